@@ -44,6 +44,7 @@ REASONS = (
     "no_force_closure",
     "qp_infeasible",
     "qp_not_converged",
+    "gait_hold",
 )
 REASON_BIT = {name: 1 << i for i, name in enumerate(REASONS)}
 
@@ -99,6 +100,29 @@ def external_wrench(problem) -> tuple[jnp.ndarray, jnp.ndarray]:
     com = objects.to_hand(obj, obj.shape.com())
     weight = obj.mass * problem.gravity
     return problem.extra_wrench.at[:3].add(weight), com
+
+
+def holding(problem, points: jnp.ndarray, normals: jnp.ndarray):
+    """Whether three contacts (object frame, (3, 3) each) hold the object alone.
+
+    Force closure and a solved force QP. Returns (ok, closure margin, forces (3, 3) hand frame).
+    """
+    obj = problem.obj
+    p_h = jax.vmap(partial(objects.to_hand, obj))(points)
+    n_h = jax.vmap(partial(objects.rotate_to_hand, obj))(normals)
+    fc, margin = closure.force_closure(p_h, -n_h, obj.mu)
+    wrench, com = external_wrench(problem)
+    qp = forces.contact_forces(p_h, -n_h, obj.mu, wrench, com, config=problem.force_config)
+    return fc & (qp.status == forces.SOLVED), margin, qp.forces
+
+
+def _holds_fail(problem, contacts: chrom.Contacts) -> jnp.ndarray:
+    """Whether an active grasp of `problem.holds` (gait intermediates) cannot hold. Shape ()."""
+    pool_p = jnp.concatenate([contacts.points, problem.kept_points, problem.leaving_point[None]])
+    pool_n = jnp.concatenate([contacts.normals, problem.kept_normals,
+                              problem.leaving_normal[None]])
+    ok = jax.vmap(lambda rows: holding(problem, pool_p[rows], pool_n[rows])[0])(problem.holds)
+    return jnp.any(problem.holds_active & ~ok)
 
 
 def cost_terms(problem, t: jnp.ndarray) -> jnp.ndarray:
@@ -219,17 +243,28 @@ def evaluate_contacts(
     )
 
 
+def decode(problem, chromosome: jnp.ndarray) -> chrom.Contacts:
+    """The contacts of one chromosome (Shape (7,)), the problem's kept roles in place."""
+    contacts = chrom.decode(problem.obj.shape, chromosome)
+    kept = problem.kept
+    return chrom.Contacts(jnp.where(kept[:, None], problem.kept_points, contacts.points),
+                          jnp.where(kept[:, None], problem.kept_normals, contacts.normals),
+                          contacts.hit | kept)
+
+
 def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     """Decode one chromosome (Shape (7,)) and evaluate it with the problem's fingers."""
     finite = jnp.all(jnp.isfinite(chromosome))
     safe = jnp.where(finite, chromosome, 0.5 * (problem.gene_lo + problem.gene_hi))
     in_bounds = jnp.all((safe >= problem.gene_lo) & (safe <= problem.gene_hi))
-    contacts = chrom.decode(problem.obj.shape, safe)
+    contacts = decode(problem, safe)
     ev = evaluate_contacts(problem, problem.fingers, contacts)
     inside = chrom.centre_inside(problem.obj.shape, safe) & in_bounds
     extra = jnp.where(finite, 0, REASON_BIT["not_finite"]) | jnp.where(
         inside, 0, REASON_BIT["centre_outside"]
     )
+    if problem.check_holds:
+        extra |= jnp.where(_holds_fail(problem, contacts), REASON_BIT["gait_hold"], 0)
     bits = ev.reasons | extra.astype(jnp.int32)
     feasible = bits == 0
     return ev._replace(

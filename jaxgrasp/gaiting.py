@@ -6,23 +6,26 @@ warm-started from the step before (one `lax.scan`) and checks joint limits, IK, 
 force closure and the force QP under gravity fixed in the hand frame. The first violation
 stops tracking and is reported (finger, joint, amplitude).
 
-Regrasp: at the last feasible pose a batch of GA runs (`synthesis.synthesize_many`) gives
-candidate grasps, best first. Optionally (beyond the paper, `lookahead`) each candidate is
-tracked ahead through the rest of the task in one batched scan and the one that goes
-furthest is preferred.
+Regrasp: at the last feasible pose the GA synthesises new grasps (`synthesis.synthesize_many`,
+one batch) for every regrasp option (`regrasp_options`): the free finger takes over the role
+of a finger that leaves, and each staying finger keeps its contact or is relocated. Kept
+contacts are fixed in the GA's problem (`GraspProblem.kept`), and the grasps the gait passes
+through while a staying finger is relocated are constraints of the GA (`GraspProblem.holds`):
+a candidate is one the gait can reach.
 
 Finger gaiting (Hong et al.'s finger rewind, as in the paper's Fig. 13): the free finger is
-placed on its new contact, the two remaining fingers of the new grasp are relocated one at a
-time (lift, move through a lift-off waypoint, place), and the finger that is not in the new
-grasp is lifted last and becomes the free finger. While a finger is in the air the other
-three hold the object: they must be in force closure with feasible forces (the same
-evaluator), within joint limits and collision-free; each moving finger's path through its
-lift-off and approach waypoints is checked for collisions at sampled points. The thumb is
-relocated like any other finger, which needs the three other fingers to hold the object in
-force closure by themselves (e.g. two fingers nearly antipodal across the object): the
-search keeps only sequences where that holds. Every candidate × finger assignment × order is
-checked in one batched call, and the feasible sequence with the fewest moves, then the best
-force-closure margin, of the best-ranked candidate is chosen.
+placed on its new contact, the relocated fingers move one at a time (lift, move through a
+lift-off waypoint, place), and the leaving finger is lifted last (to its home posture when
+the way there is clear, else it stays at its lift-off waypoint) and becomes the free finger.
+While a finger is in the air the other three hold the object: they must be in force closure
+with feasible forces (the evaluator's test), within joint limits and collision-free; each
+moving finger's path through its waypoints is checked for collisions at sampled points. The
+thumb (P1) never leaves the grasp; when it is the limiting finger it is relocated like the
+others, after the free finger is placed, while the three other fingers hold the object by
+themselves. Every candidate's sequence is checked in one batched call; each candidate with a
+feasible sequence is tracked ahead through the next window of the task (one batched scan)
+and must go on for at least one step. The choice: fewest moves, then GA fitness, then the
+closure margin; with `lookahead` (beyond the paper), the candidate that goes furthest first.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import closure, fitness, forces, ga, ik, objects, records, synthesis
+from jaxgrasp import fitness, ga, ik, objects, records, synthesis
 from jaxgrasp.geometry import axis_angle_quat, quat_mul, quat_to_mat
 from jaxgrasp.hand import finger_tip
 from jaxgrasp.plan import (
@@ -57,7 +60,7 @@ from jaxgrasp.plan import (
 class PlannerConfig:
     """Planner settings (static).
 
-    regrasp_runs: GA runs per regrasp (their final populations are the candidates).
+    regrasp_runs: GA runs per regrasp option (their final populations are the candidates).
     candidates: how many of the best candidates the gaiting search examines.
     lift_height: lift-off height above a contact along its normal (m).
     path_samples: collision samples per path segment.
@@ -67,7 +70,7 @@ class PlannerConfig:
     ga: the GA's configuration.
     """
 
-    regrasp_runs: int = 4
+    regrasp_runs: int = 2
     candidates: int = 24
     lift_height: float = 0.01
     path_samples: int = 6
@@ -128,8 +131,15 @@ def _track(problem, fingers, contacts, q0, pos, quat):
 
 
 track = jax.jit(_track)
-#: Track many candidate grasps at once: fingers (K, 3), contacts (K, ...), q0 (K, 3, J).
-track_many = jax.jit(jax.vmap(_track, in_axes=(None, 0, 0, 0, None, None)))
+
+
+def _track_holding(problem, q_rest, fingers, contacts, q0, pos, quat):
+    return _track(problem.replace(q_rest=q_rest), fingers, contacts, q0, pos, quat)
+
+
+#: Track many candidate grasps at once: the others' postures q_rest (K, F, J), fingers (K, 3),
+#: contacts (K, ...), q0 (K, 3, J).
+track_many = jax.jit(jax.vmap(_track_holding, in_axes=(None, 0, 0, 0, 0, None, None)))
 
 
 def first_violation(feasible: np.ndarray) -> int:
@@ -143,42 +153,67 @@ def first_violation(feasible: np.ndarray) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def gait_sequences(old_fingers, free: int, thumb: int) -> tuple[np.ndarray, np.ndarray]:
-    """Finger assignments of the new grasp and move orders, enumerated on the host.
+class RegraspOptions(NamedTuple):
+    """The new grasps a regrasp may aim at (host arrays, a leading option axis O).
 
-    The thumb keeps the role P1; the free finger joins at P2 or P3 with one of the two other
-    old fingers; the remaining old finger leaves. Two families of sequences:
-
-    * thumb kept (3 moves): place the free finger, relocate the kept finger, lift the leaving
-      finger; the thumb stays on its contact, so the new grasp is (old thumb contact, new P2,
-      new P3) — the finger rewind of the paper's Fig. 13;
-    * full regrasp (4 moves): the same with the thumb relocated too, before or after the kept
-      finger; it needs the three other fingers to hold the object alone meanwhile.
-
-    Returns new_fingers (S, 3) and movers (S, 4), unused moves as -1.
+    fingers: (O, 3) the new grasp's fingers by role. kept: (O, 3) bool, the roles whose
+    finger stays on its contact. leaving: (O,) the finger that leaves the grasp.
+    movers: (O, 4) the fingers moved in order, unused moves -1.
+    holds, holds_active: (O, 2, 3), (O, 2) the grasps passed through while a staying finger
+    is relocated, as `GraspProblem.holds` rows.
     """
-    others = [f for f in old_fingers if f != thumb]
-    new, movers = [], []
-    for kept in others:
-        leaving = next(f for f in others if f != kept)
-        for roles in ((free, kept), (kept, free)):
-            new.append((thumb, *roles))
-            movers.append((free, kept, leaving, -1))
-            for order in itertools.permutations((thumb, kept)):
-                new.append((thumb, *roles))
-                movers.append((free, *order, leaving))
-    return np.asarray(new, np.int32), np.asarray(movers, np.int32)
+
+    fingers: np.ndarray
+    kept: np.ndarray
+    leaving: np.ndarray
+    movers: np.ndarray
+    holds: np.ndarray
+    holds_active: np.ndarray
+
+
+#: Pool row of the leaving finger's contact in `GraspProblem.holds` (after P1–P3 decoded and
+#: the three kept contacts).
+LEAVING_ROW = 6
+
+
+def regrasp_options(old_fingers, free: int) -> RegraspOptions:
+    """Every new grasp a regrasp may aim at, with its move order.
+
+    The finger at P1 (the thumb) always stays in the grasp; the free finger takes over the
+    role of one of the two others, which leaves. The free finger is placed first; then each
+    staying finger either keeps its contact or is relocated (lift, move through a lift-off
+    waypoint, place), in a given order; the leaving finger is lifted last. Per leaving finger,
+    five options: substitution (2 moves), the other finger relocated (3), the thumb relocated
+    (3; the three fingers then hold the object alone), both relocated in either order (4).
+    While a finger is relocated, the free finger's new contact, the leaving finger's contact
+    and the other staying finger's (old or already moved) contact hold the object: the GA
+    checks those grasps (`holds`), so its candidates can be reached.
+    """
+    old = [int(f) for f in old_fingers]
+    rows = {name: [] for name in RegraspOptions._fields}
+    for leaving in old[1:]:
+        new = [free if f == leaving else f for f in old]
+        staying = [f for f in new if f != free]
+        for n in range(3):
+            for moved in itertools.permutations(staying, n):
+                holds = []
+                for i, finger in enumerate(moved):
+                    other = next(f for f in staying if f != finger)
+                    row = new.index(other) + (0 if other in moved[:i] else 3)
+                    holds.append([new.index(free), LEAVING_ROW, row])
+                rows["fingers"].append(new)
+                rows["kept"].append([f != free and f not in moved for f in new])
+                rows["leaving"].append(leaving)
+                rows["movers"].append([free, *moved, leaving] + [-1] * (2 - n))
+                rows["holds"].append(holds + [[0, 0, 0]] * (2 - n))
+                rows["holds_active"].append([True] * n + [False] * (2 - n))
+    return RegraspOptions(*(np.asarray(rows[k], bool if k in ("kept", "holds_active")
+                                       else np.int32) for k in RegraspOptions._fields))
 
 
 def _holding(problem, holders, points, normals):
-    """Force closure, margin, forces and feasibility of three holding contacts (object frame)."""
-    obj = problem.obj
-    p_h = jax.vmap(partial(objects.to_hand, obj))(points[holders])
-    n_h = jax.vmap(partial(objects.rotate_to_hand, obj))(normals[holders])
-    fc, margin = closure.force_closure(p_h, -n_h, obj.mu)
-    wrench, com = fitness.external_wrench(problem)
-    qp = forces.contact_forces(p_h, -n_h, obj.mu, wrench, com, config=problem.force_config)
-    return fc & (qp.status == forces.SOLVED), margin, qp.forces
+    """`fitness.holding` of the contacts (F, 3) of fingers `holders` (3,)."""
+    return fitness.holding(problem, points[holders], normals[holders])
 
 
 def _finger_ik(problem, finger, point, normal, lift, q0):
@@ -252,9 +287,13 @@ class _MoveRecord(NamedTuple):
 
 
 def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, new_normals):
-    """Check one gaiting sequence. Returns (ok, min margin, per-move records)."""
-    points, normals, touching, q_full = state
-    rest = problem.q_rest
+    """Check one gaiting sequence. Returns (ok, min margin, per-move records, final posture).
+
+    state: contacts (F, 3), normals (F, 3) object frame, touching (F,), posture (F, J), and
+    the home posture (F, J) a finger that leaves the grasp returns to, when it can; else it
+    stays at its lift-off waypoint.
+    """
+    points, normals, touching, q_full, home = state
     ok, worst = jnp.array(True), jnp.array(jnp.inf, points.dtype)
     records_ = []
     for m in range(movers.shape[0]):
@@ -273,39 +312,46 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
         up_ok = up_ok | ~touching[finger]
         q_down, down_ok = _finger_ik(problem, finger, goal_p, goal_n, lift, q_up)
         q_goal, goal_ok = _finger_ik(problem, finger, goal_p, goal_n, 0.0, q_down)
-        q_down = jnp.where(joins, q_down, rest[finger])
-        q_goal = jnp.where(joins, q_goal, rest[finger])
+        new_touching = holders_mask.at[finger].set(joins)
+        q_home = home[finger]
+        to_home = jnp.stack([q_start, q_up, q_home, q_home])
+        home_ok = (_path_clear(problem, q_full, finger, to_home, holders_mask, n_samples)
+                   & _posture_clear(problem, q_full.at[finger].set(q_home), new_touching))
+        q_away = jnp.where(home_ok, q_home, q_up)
+        q_down = jnp.where(joins, q_down, q_away)
+        q_goal = jnp.where(joins, q_goal, q_away)
         reach_ok = jnp.where(joins, down_ok & goal_ok, True)
         waypoints = jnp.stack([q_start, q_up, q_down, q_goal])
         path_ok = _path_clear(problem, q_full, finger, waypoints, holders_mask, n_samples)
-        new_points = jnp.where(joins, points.at[finger].set(goal_p), points)
-        new_normals = jnp.where(joins, normals.at[finger].set(goal_n), normals)
-        new_touching = holders_mask.at[finger].set(joins)
+        next_points = jnp.where(joins, points.at[finger].set(goal_p), points)
+        next_normals = jnp.where(joins, normals.at[finger].set(goal_n), normals)
         new_q = q_full.at[finger].set(q_goal)
         end_ok = _posture_clear(problem, new_q, new_touching)
         move_ok = hold_ok & up_ok & reach_ok & path_ok & end_ok
         ok &= move_ok | ~active
         worst = jnp.where(active, jnp.minimum(worst, margin), worst)
         # An unused move (-1) leaves the state as it is.
-        points = jnp.where(active, new_points, points)
-        normals = jnp.where(active, new_normals, normals)
+        points = jnp.where(active, next_points, points)
+        normals = jnp.where(active, next_normals, normals)
         touching = jnp.where(active, new_touching, touching)
         q_full = jnp.where(active, new_q, q_full)
         records_.append(_MoveRecord(jnp.where(active, finger, -1), holders, hold_forces, margin,
                                     waypoints, points, touching, holders_mask, was_touching, joins,
                                     jnp.stack([hold_ok, up_ok, reach_ok, path_ok, end_ok])))
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *records_)
-    return ok, worst, stacked
+    return ok, worst, stacked, q_full
 
 
 @partial(jax.jit, static_argnames=("lift", "n_samples"))
 def search_gaits(problem, state, new_fingers, movers, new_points, new_normals, lift, n_samples):
-    """Every candidate (K) × sequence (S) at once. Returns ok (K, S), margin (K, S), records."""
+    """Every candidate's gaiting sequence (K) at once.
+
+    new_fingers (K, 3), movers (K, M), new_points / new_normals (K, 3, 3) object frame.
+    Returns ok (K,), min margin (K,), the move records (K, M, ...) and the hand's posture at
+    the end (K, F, J).
+    """
     seq = partial(_sequence, problem, lift, n_samples, state)
-    per_candidate = jax.vmap(seq, in_axes=(0, 0, None, None))
-    return jax.vmap(per_candidate, in_axes=(None, None, 0, 0))(
-        new_fingers, movers, new_points, new_normals
-    )
+    return jax.vmap(seq)(new_fingers, movers, new_points, new_normals)
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,11 +367,8 @@ class _Grasp:
     q: np.ndarray  # (3, J)
 
 
-def _decode_many(problem, chromosomes):
-    return jax.vmap(lambda c: chrom.decode(problem.obj.shape, c))(chromosomes)
-
-
-_decode_many_jit = jax.jit(_decode_many)
+#: The contacts of candidates (K, 7), each with its own problem's kept roles (K, ...).
+_decode_candidates = jax.jit(jax.vmap(fitness.decode))
 
 
 class _Builder:
@@ -378,7 +421,7 @@ def initial_grasp(problem, key, config: PlannerConfig, ahead=None):
     With `config.lookahead` and `ahead` (the first window of poses), the run whose best grasp
     tracks the task furthest wins (ties: fitness).
     """
-    runs, _ = synthesize_assignments(problem, np.asarray(problem.fingers)[None], key, config)
+    runs, _ = _synthesize(config, key, [problem] * N_ASSIGNMENTS)
     fit = np.asarray(runs.evaluation.fitness)
     order = np.argsort(fit, kind="stable")
     if config.lookahead and ahead is not None and np.isfinite(fit).any():
@@ -386,7 +429,8 @@ def initial_grasp(problem, key, config: PlannerConfig, ahead=None):
         contacts = chrom.Contacts(ev.contacts_object, ev.normals_object,
                                   jnp.ones(fit.shape + (3,), bool))
         fingers = jnp.broadcast_to(problem.fingers, fit.shape + (3,))
-        evs = track_many(problem, fingers, contacts, ev.q, *map(jnp.asarray, ahead))
+        q_rest = jnp.broadcast_to(problem.q_rest, fit.shape + problem.q_rest.shape)
+        evs = track_many(problem, q_rest, fingers, contacts, ev.q, *map(jnp.asarray, ahead))
         reach = np.array([first_violation(f) for f in np.asarray(evs.feasible)])
         reach = np.where(np.isfinite(fit), reach, -1)
         order = order[np.argsort(-reach[order], kind="stable")]
@@ -406,6 +450,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     builder = _Builder(hand)
     limits, regrasps, failure = [], 0, None
     free = int(problem.free_finger)
+    home = np.asarray(problem.q_rest)
     key, sub = jax.random.split(key)
     first_window = (_window(poss, 0, config.window), _window(quats, 0, config.window))
     syn = initial if initial is not None else initial_grasp(problem, sub, config, first_window)
@@ -447,7 +492,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
         key, sub = jax.random.split(key)
         here = _at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
         ahead = (_window(poss, index, config.window), _window(quats, index, config.window))
-        found = _regrasp(here, grasp, free, hand.thumb_index, q_full, sub, config, ahead)
+        found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead)
         if isinstance(found, str):
             failure = f"no feasible regrasp at {format_amplitude(amplitude, task.unit)}: {found}"
             break
@@ -455,8 +500,11 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
         regrasps, stuck_at = regrasps + 1, index
         for mv in moves:
             builder.add(mv[0], amplitude, pos, quat, *mv[1:])
+        # The free finger is held where the gait left it (home, or its lift-off waypoint).
         problem = problem.replace(free_finger=jnp.asarray(free, jnp.int32),
-                                  fingers=jnp.asarray(grasp.fingers))
+                                  fingers=jnp.asarray(grasp.fingers),
+                                  q_rest=problem.q_rest.at[free].set(
+                                      jnp.asarray(q_full[free], problem.q_rest.dtype)))
     return _finish(hand, problem, task, builder, limits, regrasps, start, failure)
 
 
@@ -470,106 +518,114 @@ def _add_track(builder, grasp, amplitude, pos, quat, q_full, ev):
                 ev.force_closure, ev.closure_margin)
 
 
-def synthesize_assignments(problem, assignments: np.ndarray, key, config: PlannerConfig,
-                           q_hold=None):
-    """GA runs for each finger assignment (A, 3), `config.regrasp_runs` seeds each, batched.
+def _synthesize(config: PlannerConfig, key, problems):
+    """`config.regrasp_runs` GA runs of each problem, batched (the planner's one GA batch).
 
-    `q_hold` (F, J), at a regrasp the hand's current posture: the finger each assignment leaves
-    out is held there instead of at rest, so a candidate must clear the finger that still
-    holds the object while the free finger is placed (the first gaiting move).
-    The assignments are padded to `N_ASSIGNMENTS` (repeating the last) so that the initial
-    grasp and every regrasp share one compiled batch of runs. Returns the `Synthesis` (R, ...)
-    and the assignment of each run (R, 3).
+    Every problem checks gait holds (`check_holds`), so the initial grasp and every regrasp
+    share one compiled batch. Returns the `Synthesis` (R, ...) and the batched problem (R, ...).
     """
-    reps = np.resize(np.arange(len(assignments)), N_ASSIGNMENTS)
-    per_run = np.repeat(np.asarray(assignments)[reps], config.regrasp_runs, axis=0)
-    n = problem.q_rest.shape[0]
-    problems = []
-    for a in per_run:
-        left_out = next(f for f in range(n) if f not in a)
-        q_rest = problem.q_rest
-        if q_hold is not None:
-            q_rest = q_rest.at[left_out].set(jnp.asarray(q_hold[left_out], q_rest.dtype))
-        problems.append(problem.replace(fingers=jnp.asarray(a, jnp.int32), q_rest=q_rest,
-                                        free_finger=jnp.asarray(left_out, jnp.int32),
-                                        free_touching=jnp.asarray(q_hold is not None)))
+    per_run = [p.replace(check_holds=True) for p in problems for _ in range(config.regrasp_runs)]
+    batched = synthesis.stack_problems(per_run)
     keys = ga.run_keys(key, len(per_run))
-    runs = synthesis.synthesize_many(synthesis.stack_problems(problems), keys, config.ga,
-                                     batched_problem=True)
-    return runs, per_run
+    return synthesis.synthesize_many(batched, keys, config.ga, batched_problem=True), batched
 
 
-#: Finger assignments tried per regrasp (the thumb at P1, the free finger at P2 or P3 with one
-#: of the two others): four.
-N_ASSIGNMENTS = 4
+def regrasp_problems(problem, options: RegraspOptions, q_full, points, normals) -> list:
+    """One GA problem per regrasp option, at the hand's posture `q_full` (F, J).
+
+    points, normals: (F, 3) the touching fingers' contacts (object frame). The leaving finger
+    is held at its posture and touches the object (a candidate must clear it while the free
+    finger is placed); the kept roles keep their contacts; the gait's holds are checked.
+    """
+    dtype = problem.q_rest.dtype
+    as_array = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    out = []
+    for o in range(len(options.fingers)):
+        fingers, left = options.fingers[o], int(options.leaving[o])
+        out.append(problem.replace(
+            fingers=jnp.asarray(fingers, jnp.int32), free_finger=jnp.asarray(left, jnp.int32),
+            free_touching=jnp.asarray(True),
+            q_rest=problem.q_rest.at[left].set(as_array(q_full[left])),
+            kept=jnp.asarray(options.kept[o]), kept_points=as_array(points[fingers]),
+            kept_normals=as_array(normals[fingers]), leaving_point=as_array(points[left]),
+            leaving_normal=as_array(normals[left]), holds=jnp.asarray(options.holds[o]),
+            holds_active=jnp.asarray(options.holds_active[o])))
+    return out
 
 
-def _regrasp(problem, grasp, free, thumb, q_full, key, config, ahead):
-    """New grasp and its gaiting moves, or a string saying why there is none."""
-    new_fingers, movers = gait_sequences(list(grasp.fingers), free, thumb)
-    assignments = np.unique(new_fingers, axis=0)
-    runs, run_fingers = synthesize_assignments(problem, assignments, key, config, q_full)
+#: GA problems per planner batch: the ten `regrasp_options` (the initial grasp repeats its
+#: problem to the same batch).
+N_ASSIGNMENTS = 10
+
+
+def _regrasp(problem, grasp, free, q_full, home, key, config, ahead):
+    """New grasp, free finger, posture and gaiting moves, or a string saying why none.
+
+    The GA runs for every `regrasp_options` entry at once; their final populations give
+    `config.candidates` distinct feasible candidates, whose gaiting sequences are checked in
+    one batched call; each candidate with a feasible sequence is then tracked ahead through
+    the next window of the task, and must go on for at least one step. Choice: fewest moves,
+    then GA fitness, then closure margin; with `config.lookahead`, the candidate that tracks
+    furthest comes first.
+    """
+    options = regrasp_options(grasp.fingers, free)
+    n_fingers = q_full.shape[0]
+    points = np.zeros((n_fingers, 3))
+    normals = np.tile([0.0, 0.0, 1.0], (n_fingers, 1))
+    points[grasp.fingers] = grasp.points
+    normals[grasp.fingers] = grasp.normals
+    runs, problems = _synthesize(config, key,
+                                 regrasp_problems(problem, options, q_full, points, normals))
     pop = np.asarray(runs.population).reshape(-1, 7)
     fit = np.asarray(runs.population_fitness).reshape(-1)
-    pop_fingers = np.repeat(run_fingers, runs.population.shape[1], axis=0)
-    order = _diverse_candidates(pop, fit, pop_fingers, config.candidates)
+    pop_run = np.repeat(np.arange(runs.population.shape[0]), runs.population.shape[1])
+    run_option = pop_run // config.regrasp_runs
+    order = _diverse_candidates(pop, fit, run_option, config.candidates)
     if order.size == 0:
         best = jax.tree.map(lambda x: np.asarray(x)[0], runs.evaluation)
         return "the GA found no feasible grasp (" + ", ".join(
             fitness.reason_names(int(best.reasons))) + ")"
     order = np.resize(order, config.candidates)  # a fixed K: one compiled search
-    cand = jnp.asarray(pop[order])
-    decoded = _decode_many_jit(problem, cand)
-    matches = np.all(pop_fingers[order][:, None, :] == new_fingers[None, :, :], axis=-1)
-
-    F = q_full.shape[0]
-    points = np.zeros((F, 3))
-    normals = np.zeros((F, 3))
-    normals[:, 2] = 1
-    points[grasp.fingers] = grasp.points
-    normals[grasp.fingers] = grasp.normals
-    touching = np.zeros(F, bool)
-    touching[grasp.fingers] = True
+    option = run_option[order]
+    decoded = _decode_candidates(jax.tree.map(lambda x: x[jnp.asarray(pop_run[order])], problems),
+                                 jnp.asarray(pop[order]))
     dtype = problem.gene_lo.dtype
+    touching = np.zeros(n_fingers, bool)
+    touching[grasp.fingers] = True
     state = (jnp.asarray(points, dtype), jnp.asarray(normals, dtype), jnp.asarray(touching),
-             jnp.asarray(q_full, dtype))
-    ok, margin, recs = search_gaits(problem, state, jnp.asarray(new_fingers), jnp.asarray(movers),
-                                    decoded.points, decoded.normals, config.lift_height,
-                                    config.path_samples)
-    ok, margin = np.asarray(ok) & matches, np.asarray(margin)
+             jnp.asarray(q_full, dtype), jnp.asarray(home, dtype))
+    movers, fingers = options.movers[option], options.fingers[option]
+    ok, margin, recs, q_ends = search_gaits(
+        problem, state, jnp.asarray(fingers), jnp.asarray(movers), decoded.points,
+        decoded.normals, config.lift_height, config.path_samples)
+    ok, margin, q_ends = np.asarray(ok), np.asarray(margin), np.asarray(q_ends)
     if not ok.any():
-        return _why_no_gait(recs, movers, matches)
-    rank = np.where(ok.any(axis=1))[0]
-    if config.lookahead:
-        rank = _rank_by_lookahead(problem, rank, ok, margin, new_fingers, decoded, ahead)
-    # Fewest moves first, then the candidate's rank (GA fitness, or lookahead), then margin.
+        return _why_no_gait(recs, movers)
+    reach = _reach(problem, fingers, decoded, q_ends, ahead)
+    usable = ok & (reach > 0)
+    if not usable.any():
+        return f"{int(ok.sum())} candidates have a feasible gait, but none can continue the task"
     n_moves = (movers >= 0).sum(axis=1)
-    order_of = np.full(len(ok), len(ok))
-    order_of[rank] = np.arange(len(rank))
-    kk, ss = np.nonzero(ok)
-    best = np.lexsort((-margin[kk, ss], order_of[kk], n_moves[ss]))[0]
-    k, s = int(kk[best]), int(ss[best])
-    rec = _MoveRecord(*(np.asarray(x)[k, s] for x in recs))
-    fingers = new_fingers[s]
+    keys = (-margin, fit[order], n_moves) + ((-reach,) if config.lookahead else ())
+    k = next(int(i) for i in np.lexsort(keys) if usable[i])
+    rec = _MoveRecord(*(np.asarray(x)[k] for x in recs))
     moves, q_end = _expand_moves(rec, q_full)
-    final_points = rec.points[-1]
-    final_normals = _final_normals(rec, normals, fingers, decoded.normals[k], new_fingers[s])
-    new = _Grasp(fingers, final_points[fingers], final_normals, q_end[fingers])
-    new_free = int(next(f for f in range(q_full.shape[0]) if f not in fingers))
-    return new, new_free, q_end, moves
+    new = _Grasp(fingers[k], np.asarray(decoded.points[k]), np.asarray(decoded.normals[k]),
+                 q_end[fingers[k]])
+    return new, int(options.leaving[option[k]]), q_end, moves
 
 
-def _diverse_candidates(pop, fit, pop_fingers, k: int) -> np.ndarray:
-    """Indices of up to `k` feasible, distinct individuals, the assignments taking turns.
+def _diverse_candidates(pop, fit, groups, k: int) -> np.ndarray:
+    """Indices of up to `k` feasible, distinct individuals, the groups (N,) taking turns.
 
-    A converged population repeats its best individual, and one assignment's best grasps
-    would crowd out the others': the best of each assignment comes first, then each one's
-    second best, and so on (ties by fitness).
+    A converged population repeats its best individual, and one regrasp option's best grasps
+    would crowd out the others': the best of each group comes first, then each one's second
+    best, and so on (ties by fitness).
     """
     distinct = np.zeros(len(fit), bool)
     distinct[np.unique(np.round(pop, 6), axis=0, return_index=True)[1]] = True
     idx = np.flatnonzero(distinct & np.isfinite(fit))
-    group = np.unique(pop_fingers[idx], axis=0, return_inverse=True)[1].reshape(-1)
+    group = np.asarray(groups)[idx]
     rank = np.empty(len(idx), int)
     for g in np.unique(group):
         members = np.flatnonzero(group == g)
@@ -577,30 +633,17 @@ def _diverse_candidates(pop, fit, pop_fingers, k: int) -> np.ndarray:
     return idx[np.lexsort((fit[idx], rank))][:k]
 
 
-def _why_no_gait(recs, movers, valid) -> str:
-    """Which check stops the gaiting sequences, counted at each sequence's first failed move.
+def _why_no_gait(recs, movers) -> str:
+    """Which check stops the gaiting sequences (K,), counted at each one's first failed move.
 
-    `valid` (K, S) marks the sequences whose assignment matches their candidate's.
+    movers: (K, M), unused moves -1.
     """
-    checks = np.asarray(recs.checks)  # (K, S, M, 5)
-    active = np.broadcast_to((movers >= 0)[None, :, :, None], checks.shape[:3] + (1,))
-    failed = ~checks & active
-    move_failed = failed.any(axis=-1)
-    first = np.argmax(move_failed, axis=-1)
-    counts = np.zeros(len(MOVE_CHECKS), int)
-    for idx in zip(*np.nonzero(valid), strict=True):
-        counts += failed[idx + (first[idx],)]
+    checks = np.asarray(recs.checks)  # (K, M, 5)
+    failed = ~checks & (movers >= 0)[..., None]
+    first = np.argmax(failed.any(axis=-1), axis=-1)  # (K,)
+    counts = failed[np.arange(len(first)), first].sum(axis=0)
     parts = [f"{name} failed in {c}" for name, c in zip(MOVE_CHECKS, counts, strict=True) if c]
-    return (f"none of {int(valid.sum())} gaiting sequences is feasible (" + "; ".join(parts)
-            + ")")
-
-
-def _final_normals(rec, old_normals, fingers, cand_normals, roles):
-    """Normals of the new grasp: the candidate's for placed fingers, the old one otherwise."""
-    moved = set(int(f) for f in rec.finger if f >= 0)
-    cand = np.asarray(cand_normals)
-    return np.stack([cand[r] if int(f) in moved else old_normals[int(f)]
-                     for r, f in enumerate(roles)])
+    return (f"none of {len(checks)} gaiting sequences is feasible (" + "; ".join(parts) + ")")
 
 
 def _expand_moves(rec: _MoveRecord, q_full):
@@ -629,18 +672,18 @@ def _expand_moves(rec: _MoveRecord, q_full):
     return out, q
 
 
-def _rank_by_lookahead(problem, rank, ok, margin, new_fingers, decoded, ahead):
-    """Candidates re-ranked by how far each can continue the task (stable on ties)."""
+def _reach(problem, fingers, contacts, q_end, ahead) -> np.ndarray:
+    """How many steps of `ahead` (poses (W, 3), (W, 4)) each new grasp tracks. Shape (K,).
+
+    fingers (K, 3), contacts (K, ...) object frame, q_end (K, F, J) the posture after gaiting.
+    """
     poss, quats = ahead
-    best_seq = np.argmax(np.where(ok[rank], margin[rank], -np.inf), axis=1)
-    fingers = jnp.asarray(new_fingers[best_seq])
-    contacts = chrom.Contacts(decoded.points[rank], decoded.normals[rank],
-                              jnp.ones((len(rank), 3), bool))
-    q0 = problem.kin.q_mid[fingers]
-    evs = track_many(problem, fingers, contacts, jnp.asarray(q0, problem.gene_lo.dtype),
-                     jnp.asarray(poss), jnp.asarray(quats))
-    reach = np.array([first_violation(f) for f in np.asarray(evs.feasible)])
-    return rank[np.argsort(-reach, kind="stable")]
+    q0 = np.take_along_axis(q_end, fingers[:, :, None], axis=1)
+    dtype = problem.gene_lo.dtype
+    evs = track_many(problem, jnp.asarray(q_end, dtype), jnp.asarray(fingers), contacts,
+                     jnp.asarray(q0, dtype),
+                     jnp.asarray(poss, dtype), jnp.asarray(quats, dtype))
+    return np.array([first_violation(f) for f in np.asarray(evs.feasible)])
 
 
 def _finish(hand, problem, task, builder, limits, regrasps, start, failure) -> Plan:

@@ -47,6 +47,17 @@ class GraspProblem:
       free_touching: Shape () bool, the free finger rests on the object (at a regrasp, the
         finger that leaves the grasp still holds it while the free one is placed): its tip is
         then exempt from the object-collision check, as a grasping finger's is.
+      kept: Shape (3,) bool, roles whose contact is given, not decoded: at a regrasp the
+        fingers that stay where they are (the chromosome then places only the other roles).
+      kept_points, kept_normals: Shape (3, 3), those contacts and outward normals (object
+        frame); ignored where `kept` is False. At a regrasp, every row holds the current
+        contact of the finger at that role (the free finger's row is unused).
+      leaving_point, leaving_normal: Shape (3,), the contact of the finger that leaves the
+        grasp at a regrasp (object frame).
+      holds: Shape (2, 3) int, grasps the regrasp gait passes through while a finger is
+        relocated, as rows of the pool (P1, P2, P3 decoded, `kept_points` 0–2, the leaving
+        contact); `holds_active` (Shape (2,) bool) says which are used. Checked (force
+        closure and forces) only when `check_holds`.
       weights: Shape (3,), (A1, A2, A3).
       t_lo, t_hi: Shape (3,), normalisation bounds T_min, T_max of (T1, T2, T3).
       gravity: Shape (3,), in the hand frame.
@@ -63,6 +74,7 @@ class GraspProblem:
       force_config: the contact-force solver's settings (`ForceConfig`: facets, cone kind and
         iterations static; the minimum normal force f_min traced).
       ik_iterations: static IK iteration count.
+      check_holds: static, whether `holds` are checked (the planner's regrasp batches).
     """
 
     kin: object
@@ -71,6 +83,13 @@ class GraspProblem:
     free_finger: jnp.ndarray
     q_rest: jnp.ndarray
     free_touching: jnp.ndarray
+    kept: jnp.ndarray
+    kept_points: jnp.ndarray
+    kept_normals: jnp.ndarray
+    leaving_point: jnp.ndarray
+    leaving_normal: jnp.ndarray
+    holds: jnp.ndarray
+    holds_active: jnp.ndarray
     weights: jnp.ndarray
     t_lo: jnp.ndarray
     t_hi: jnp.ndarray
@@ -86,6 +105,7 @@ class GraspProblem:
     ik_tol: jnp.ndarray
     force_config: ForceConfig
     ik_iterations: int = _field(static=True)
+    check_holds: bool = _field(static=True)
 
     def replace(self, **changes) -> GraspProblem:
         """A copy with some fields changed."""
@@ -254,6 +274,13 @@ def make_problem(
         free_finger=jnp.asarray(free, dtype=jnp.int32),
         q_rest=as_array(rest_pose(hand)),
         free_touching=jnp.asarray(False),
+        kept=jnp.zeros(3, bool),
+        kept_points=as_array(np.zeros((3, 3))),
+        kept_normals=as_array(np.tile([0.0, 0.0, 1.0], (3, 1))),
+        leaving_point=as_array(np.zeros(3)),
+        leaving_normal=as_array([0.0, 0.0, 1.0]),
+        holds=jnp.zeros((2, 3), jnp.int32),
+        holds_active=jnp.zeros(2, bool),
         weights=as_array(resolve_weights(weights)),
         t_lo=as_array(np.zeros(3)),
         t_hi=as_array(np.ones(3)),
@@ -269,6 +296,7 @@ def make_problem(
         ik_tol=as_array(ik_tol),
         force_config=dataclasses.replace(force_config or ForceConfig(), f_min=as_array(f_min)),
         ik_iterations=int(ik_iterations),
+        check_holds=False,
     )
     problem = problem.replace(nominal_angles=as_array(nominal_angles(problem)))
     if t_bounds is not None:

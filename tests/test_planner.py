@@ -89,3 +89,59 @@ def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotati
 def test_json_round_trip(rotation_plan, tmp_path):
     path = rotation_plan.save(tmp_path / "plan.json")
     assert Plan.load(path) == rotation_plan
+
+
+def test_regrasp_options_enumerate_the_gait_families():
+    """Thumb (3) at P1, index (0) and ring (2) grasping, middle (1) free."""
+    opts = gaiting.regrasp_options([3, 0, 2], free=1)
+    assert len(opts.fingers) == gaiting.N_ASSIGNMENTS == 10
+    for o in range(len(opts.fingers)):
+        fingers, movers = list(opts.fingers[o]), [m for m in opts.movers[o] if m >= 0]
+        leaving = int(opts.leaving[o])
+        assert fingers[0] == 3 and 1 in fingers and leaving not in fingers
+        # The free finger is placed first, the leaving finger lifted last; the relocated
+        # fingers are exactly the staying ones that do not keep their contact.
+        assert movers[0] == 1 and movers[-1] == leaving
+        relocated = {f for r, f in enumerate(fingers) if f != 1 and not opts.kept[o][r]}
+        assert set(movers[1:-1]) == relocated
+        assert opts.holds_active[o].sum() == len(relocated)
+        for h, finger in zip(opts.holds[o][opts.holds_active[o]], movers[1:-1], strict=True):
+            # Held meanwhile: the free finger's new contact, the leaving finger's old one and
+            # the other staying finger's contact (never the moving finger's).
+            assert h[0] == fingers.index(1) and h[1] == gaiting.LEAVING_ROW
+            assert h[2] % 3 != fingers.index(finger)
+    families = sorted(len([m for m in mv if m >= 0]) for mv in opts.movers)
+    assert families == [2, 2, 3, 3, 3, 3, 4, 4, 4, 4]
+
+
+def test_kept_roles_and_gait_holds(cylinder_problem):
+    """Kept roles decode to the given contacts; an active hold that cannot hold is flagged."""
+    import jax.numpy as jnp
+
+    from jaxgrasp import chromosome as chrom
+    from jaxgrasp import fitness
+
+    p = cylinder_problem
+    dtype = p.gene_lo.dtype
+    r = float(p.obj.shape.radius)
+    angles = np.radians([0.0, 120.0, 240.0])
+    normals = np.stack([np.cos(angles), np.sin(angles), np.zeros(3)], axis=1)
+    kept = p.replace(kept=jnp.array([False, True, False]),
+                     kept_points=jnp.asarray(r * normals, dtype),
+                     kept_normals=jnp.asarray(normals, dtype))
+    x = 0.5 * (p.gene_lo + p.gene_hi)
+    free, fixed = chrom.decode(p.obj.shape, x), fitness.decode(kept, x)
+    free_points, fixed_points = np.asarray(free.points), np.asarray(fixed.points)
+    np.testing.assert_allclose(fixed_points[1], r * normals[1], atol=1e-6)
+    np.testing.assert_allclose(fixed_points[[0, 2]], free_points[[0, 2]], atol=1e-7)
+    assert bool(fixed.hit[1])
+    # The pool: decoded P1-P3, kept rows 3-5, the leaving contact (row 6).
+    holds = kept.replace(leaving_point=jnp.asarray(r * normals[0], dtype),
+                         leaving_normal=jnp.asarray(normals[0], dtype),
+                         holds_active=jnp.array([True, False]))
+    spread = holds.replace(holds=jnp.asarray([[6, 4, 5], [0, 0, 0]], jnp.int32))
+    bunched = holds.replace(holds=jnp.asarray([[6, 6, 3], [0, 0, 0]], jnp.int32))
+    assert not bool(jax.jit(fitness._holds_fail)(spread, fixed))  # 120 deg apart: holds
+    assert bool(jax.jit(fitness._holds_fail)(bunched, fixed))  # two contacts: cannot
+    ok, _, f = fitness.holding(p, jnp.asarray(r * normals, dtype), jnp.asarray(normals, dtype))
+    assert bool(ok) and np.allclose(np.linalg.norm(np.asarray(f), axis=1), 0.207, rtol=0.05)
