@@ -52,33 +52,31 @@ def _kernel_env() -> dict:
 
 
 @pytest.fixture(scope="module")
-def executed():
-    """{name: (executed notebook or the exception it raised, seconds)}, run in one kernel."""
+def kernel():
+    """One python3 kernel for every notebook of the module (shared compiled programs)."""
     from jupyter_client.manager import KernelManager
-    from nbclient import NotebookClient
 
     km = KernelManager(kernel_name="python3")
     km.start_kernel(env=_kernel_env(), cwd=str(NOTEBOOK_DIR))
-    results = {}
+    yield km
+    km.shutdown_kernel(now=True)
+
+
+def _execute(km, name: str):
+    """The notebook executed in `km` after ``%reset -f``; raises on a failing cell."""
+    from nbclient import NotebookClient
+
+    nb = _read(name)
+    nb.cells.insert(0, nbformat.v4.new_code_cell("%reset -f"))
+    client = NotebookClient(nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name="python3")
+    start = time.perf_counter()
     try:
-        for name in NOTEBOOKS:
-            nb = _read(name)
-            nb.cells.insert(0, nbformat.v4.new_code_cell("%reset -f"))
-            client = NotebookClient(nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name="python3")
-            start = time.perf_counter()
-            try:
-                client.execute()
-                outcome = nb
-            except Exception as e:  # a failing notebook fails its own test only
-                outcome = e
-            finally:
-                if client.kc is not None:
-                    client.kc.stop_channels()
-            results[name] = (outcome, time.perf_counter() - start)
-            print(f"notebook {name}: {results[name][1]:.0f} s", file=sys.stderr)
+        client.execute()
     finally:
-        km.shutdown_kernel(now=True)
-    return results
+        if client.kc is not None:
+            client.kc.stop_channels()
+        print(f"notebook {name}: {time.perf_counter() - start:.0f} s", file=sys.stderr)
+    return nb
 
 
 def _outputs(nb):
@@ -127,10 +125,8 @@ CHECKS = {"grasp_synthesis": _check_synthesis, "regrasp": _check_regrasp,
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_runs_small(executed, name):
-    nb, _ = executed[name]
-    if isinstance(nb, Exception):
-        pytest.fail(f"{name}.ipynb failed: {nb}")
+def test_notebook_runs_small(kernel, name):
+    nb = _execute(kernel, name)
     outputs = _outputs(nb)
     assert not [out for out in outputs if out.output_type == "error"]
     assert any("image/png" in out.get("data", {}) for out in outputs), "no figure"
