@@ -66,6 +66,8 @@ class PlannerConfig:
     path_samples: collision samples per path segment.
     lookahead: prefer the candidate that can continue the task furthest (beyond the paper).
     max_regrasps: give up after this many regrasps.
+    max_in_place: regrasps allowed in a row at one pose when no new grasp can go on at once
+      (the next regrasp starts from the new grasp there).
     window: tracking (and lookahead) steps per compiled scan.
     ga: the GA's configuration.
     """
@@ -76,6 +78,7 @@ class PlannerConfig:
     path_samples: int = 6
     lookahead: bool = False
     max_regrasps: int = 40
+    max_in_place: int = 2
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=200)
@@ -463,7 +466,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     q_full = np.asarray(ev0.q_full).reshape(problem.q_rest.shape)
     pos, quat, amplitude = np.asarray(problem.obj.pos), np.asarray(problem.obj.quat), 0.0
     _add_track(builder, grasp, amplitude, pos, quat, q_full, ev0)
-    index, stuck_at = 0, -1
+    index, stuck_at, in_place = 0, -1, 0
     while index < len(amps):
         valid = min(config.window, len(amps) - index)
         evs = track(problem, jnp.asarray(grasp.fingers), _contacts(grasp), jnp.asarray(grasp.q),
@@ -483,7 +486,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
             continue
         at_limit = jax.tree.map(lambda x, k=bad: x[k], evs)
         limits.append(_limit_of(hand, problem, at_limit, grasp.fingers, amps[index]))
-        if stuck_at == index:
+        in_place = in_place + 1 if stuck_at == index else 0
+        if in_place > config.max_in_place:
             failure = f"the new grasp cannot continue at {format_amplitude(amplitude, task.unit)}"
             break
         if regrasps >= config.max_regrasps:
@@ -492,7 +496,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
         key, sub = jax.random.split(key)
         here = _at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
         ahead = (_window(poss, index, config.window), _window(quats, index, config.window))
-        found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead)
+        found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead,
+                         in_place < config.max_in_place)
         if isinstance(found, str):
             failure = f"no feasible regrasp at {format_amplitude(amplitude, task.unit)}: {found}"
             break
@@ -558,7 +563,7 @@ def regrasp_problems(problem, options: RegraspOptions, q_full, points, normals) 
 N_ASSIGNMENTS = 10
 
 
-def _regrasp(problem, grasp, free, q_full, home, key, config, ahead):
+def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
     """New grasp, free finger, posture and gaiting moves, or a string saying why none.
 
     The GA runs for every `regrasp_options` entry at once; their final populations give
@@ -566,7 +571,8 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead):
     one batched call; each candidate with a feasible sequence is then tracked ahead through
     the next window of the task, and must go on for at least one step. Choice: fewest moves,
     then GA fitness, then closure margin; with `config.lookahead`, the candidate that tracks
-    furthest comes first.
+    furthest comes first. When none can go on and `in_place_ok`, the reachable candidate whose
+    joints have the most room (`joint_room`) is taken, for another regrasp at the same pose.
     """
     options = regrasp_options(grasp.fingers, free)
     n_fingers = q_full.shape[0]
@@ -603,10 +609,14 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead):
         return _why_no_gait(recs, movers)
     reach = _reach(problem, fingers, decoded, q_ends, ahead)
     usable = ok & (reach > 0)
-    if not usable.any():
-        return f"{int(ok.sum())} candidates have a feasible gait, but none can continue the task"
     n_moves = (movers >= 0).sum(axis=1)
     keys = (-margin, fit[order], n_moves) + ((-reach,) if config.lookahead else ())
+    if not usable.any():
+        if not in_place_ok:
+            return (f"{int(ok.sum())} candidates have a feasible gait, but none can continue "
+                    "the task")
+        usable = ok
+        keys = (-margin, -joint_room(problem, fingers, q_ends))
     k = next(int(i) for i in np.lexsort(keys) if usable[i])
     rec = _MoveRecord(*(np.asarray(x)[k] for x in recs))
     moves, q_end = _expand_moves(rec, q_full)
@@ -670,6 +680,16 @@ def _expand_moves(rec: _MoveRecord, q_full):
             out.append(("place", q.copy(), points, rec.touching[m], placed, True,
                         float(rec.margin[m]), f))
     return out, q
+
+
+def joint_room(problem, fingers, q) -> np.ndarray:
+    """The grasping joints' least room to a limit, as a fraction of the range.
+
+    fingers (K, 3), q (K, F, J). Shape (K,).
+    """
+    lo, hi = np.asarray(problem.kin.q_lo)[fingers], np.asarray(problem.kin.q_hi)[fingers]
+    qf = np.take_along_axis(q, fingers[:, :, None], axis=1)
+    return np.min(np.minimum(qf - lo, hi - qf) / (hi - lo), axis=(1, 2))
 
 
 def _reach(problem, fingers, contacts, q_end, ahead) -> np.ndarray:
