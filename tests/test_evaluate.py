@@ -1,6 +1,5 @@
 """The population evaluator: one jit(vmap) call, failures as values, no recompiles."""
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -102,13 +101,11 @@ def test_determinism(cylinder_problem, population):
 
 
 def test_parameter_changes_do_not_recompile(cylinder_problem, population):
-    """Weights, μ, pose and size are traced: one trace serves them all."""
+    """Weights, μ, pose and size are traced: the session's compiled evaluator serves them all."""
     import dataclasses
 
     x, _ = population
     p = cylinder_problem
-    traced = chex.assert_max_traces(fitness.evaluate_one, n=1)
-    f = jax.jit(jax.vmap(traced, in_axes=(None, 0)))
     obj = p.obj
     variants = [
         p,
@@ -118,6 +115,7 @@ def test_parameter_changes_do_not_recompile(cylinder_problem, population):
         p.replace(obj=dataclasses.replace(
             obj, shape=dataclasses.replace(obj.shape, radius=obj.shape.radius * 1.1))),
     ]
+    compiled = fitness.evaluate_batch._cache_size()
     for v in variants:
-        f(v, x[:16]).fitness.block_until_ready()
-    chex.clear_trace_counter()
+        evaluate(v, x[:16]).fitness.block_until_ready()
+    assert fitness.evaluate_batch._cache_size() == compiled

@@ -26,6 +26,7 @@ FEASIBILITY_ATOL = 1e-4  # N, independent check of forces we call SOLVED
 GRAD_RTOL = 1e-5  # directional derivatives against central differences (float64)
 COUNT = 1200
 WELL_POSED_T1 = 1e4  # N^2; the loads here are below 2 N
+PAD_ROWS = 200  # `solve` pads smaller batches: one compiled `batch_solver` per cone and dtype
 
 
 @functools.cache
@@ -59,10 +60,14 @@ def clarabel_results(cone):
 
 
 def solve(cone, dtype, p, n, mu, w_ext, c, f_min=None):
-    solver = batch_solver(cone)
+    """Solutions of a batch of grasps; without ``f_min``, batches of fewer than `PAD_ROWS`
+    grasps are padded with copies of the first (and the padding dropped)."""
     if f_min is None:
-        args = (p, n, mu, w_ext, c)
-        return solver(*(np.asarray(a, dtype) for a in args))
+        args = [np.asarray(a, dtype) for a in (p, n, mu, w_ext, c)]
+        rows = len(args[0])
+        pad = max(PAD_ROWS - rows, 0)
+        sol = batch_solver(cone)(*(np.concatenate([a, np.repeat(a[:1], pad, 0)]) for a in args))
+        return jax.tree.map(lambda x: x[:rows], sol)
     config = ForceConfig(cone=cone, f_min=jnp.asarray(f_min, dtype))
     solver = jax.jit(jax.vmap(lambda *a: contact_forces(*a[:-1], config=a[-1]),
                               in_axes=(0, 0, 0, 0, 0, ForceConfig(cone=cone, f_min=0, tol=None))))
@@ -146,7 +151,7 @@ def test_matches_clarabel(cone, dtype):
 def test_spherical_cap_under_gravity_is_infeasible(cone):
     """Fingers on the top cap can only push down; gravity pulls down too."""
     rng = np.random.default_rng(5)
-    count = 200
+    count = PAD_ROWS
     z = rng.uniform(np.cos(np.pi / 3), 1.0, (count, 3))
     phi = rng.uniform(0, 2 * np.pi, (count, 3))
     rho = np.sqrt(1 - z**2)
@@ -211,7 +216,7 @@ def test_degenerate_input_gives_status_and_finite_values():
     cases = [(collinear, n, 0.5, w), (p, np.zeros((3, 3)), 0.5, w), (p, n, 0.0, w),
              (p, n, np.nan, w), (p, n, 0.5, nan_w), (p * np.inf, n, 0.5, w)]
     args = [np.stack(x).astype(np.float32) for x in zip(*cases, strict=True)]
-    sol = batch_solver("pyramid")(*args, np.zeros((len(cases), 3), np.float32))
+    sol = solve("pyramid", np.float32, *args, np.zeros((len(cases), 3)))
     assert np.all(np.asarray(sol.status) == DEGENERATE)
     for leaf in jax.tree_util.tree_leaves(sol):
         assert np.all(np.isfinite(np.asarray(leaf)))
