@@ -1,4 +1,4 @@
-"""Shared benchmark helpers: device and versions, compile vs run timing, peak memory, JSON, table."""
+"""Shared benchmark helpers: device, versions, compile vs run time, peak memory, JSON, tables."""
 
 from __future__ import annotations
 
@@ -54,7 +54,10 @@ def time_jitted(fn: Callable, *args, repeats: int = 5) -> dict:
 
 
 def peak_memory() -> dict:
-    """Peak host RSS of this process and, where the backend reports it, peak device memory (bytes)."""
+    """Peak host RSS of this process and, where the backend reports it, peak device memory.
+
+    In bytes.
+    """
     out = {"host_peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
     stats = jax.devices()[0].memory_stats() or {}
     if "peak_bytes_in_use" in stats:

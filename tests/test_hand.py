@@ -227,14 +227,19 @@ def test_finger_override_sets_the_tip(allegro):
     np.testing.assert_array_equal(hand.kin.joint_rot, allegro.kin.joint_rot)
 
 
-_CHAIN = """<body name="{n}a" pos="{x} 0 0"><joint name="{n}1" type="{t}" axis="0 1 0" range="0 1"/><geom size="0.01"/>
-<body name="{n}b" pos="0 0 0.05"><joint name="{n}2" axis="0 1 0" range="0 1"/><geom size="0.01"/>{extra}</body></body>"""
+_CHAIN = (
+    '<body name="{n}a" pos="{x} 0 0"><joint name="{n}1" type="{t}" axis="0 1 0" range="0 1"/>'
+    '<geom size="0.01"/>\n'
+    '<body name="{n}b" pos="0 0 0.05"><joint name="{n}2" axis="0 1 0" range="0 1"/>'
+    '<geom size="0.01"/>{extra}</body></body>'
+)
 
 
 def _mjcf(tmp_path, body):
     path = tmp_path / "hand.xml"
     path.write_text(
-        f'<mujoco><worldbody><body name="palm"><geom size="0.02"/>{body}</body></worldbody></mujoco>'
+        '<mujoco><worldbody><body name="palm"><geom size="0.02"/>'
+        f"{body}</body></worldbody></mujoco>"
     )
     return path
 
@@ -256,7 +261,8 @@ def _mjcf(tmp_path, body):
                     n="b",
                     x=0.03,
                     t="hinge",
-                    extra='<body pos="0 0 0.05"><joint axis="0 1 0" range="0 1"/><geom size="0.01"/></body>',
+                    extra='<body pos="0 0 0.05"><joint axis="0 1 0" range="0 1"/>'
+                    '<geom size="0.01"/></body>',
                 ),
             ),
             "unequal joint counts",
