@@ -56,6 +56,7 @@ from jaxgrasp.closure import (
     safe_normalize,
 )
 from jaxgrasp.errors import ParameterError
+from jaxgrasp.linalg import det, orthonormal_columns, solve, solve_and_det
 
 SOLVED = 0
 INFEASIBLE = 1
@@ -152,11 +153,9 @@ def _equilibrium_set(p, w_ext, c):
     second_moment = jnp.sum(r * r) * jnp.eye(3, dtype=p.dtype) - jnp.einsum(
         "ia,ib->ab", r, r, precision=HIGHEST
     )
-    y_torque = -jnp.linalg.solve(second_moment, torque)
+    y_torque = -solve(second_moment, torque)
     f0 = -force / 3 + jnp.cross(y_torque, r)
-    basis = internal_force_basis(p).reshape(9, 3)
-    chol = jnp.linalg.cholesky(jnp.dot(basis.T, basis, precision=HIGHEST))
-    null = jax.scipy.linalg.solve_triangular(chol, basis.T, lower=True).T
+    null = orthonormal_columns(internal_force_basis(p).reshape(9, 3))
     return f0.reshape(9), null, length
 
 
@@ -231,11 +230,11 @@ def _dual_active_set(table, tol, iterations, dtype):
         mask = st.active.astype(dtype)
         gram = jnp.dot(st.rows, st.rows.T, precision=HIGHEST)
         system = mask[:, None] * gram * mask[None, :] + jnp.diag(1 - mask)
-        # Active rows are independent by construction; guard the numerically singular case.
-        independent = jnp.abs(jnp.linalg.det(system)) > eps**2
-        system = jnp.where(independent, system, jnp.eye(3, dtype=dtype))
-        r = mask * jnp.linalg.solve(system, mask * jnp.dot(st.rows, a_p, precision=HIGHEST))
-        independent = independent & jnp.all(jnp.isfinite(r))
+        # Active rows are independent by construction; guard the numerically singular case
+        # (no derivative passes here, so the solve may see the singular system).
+        r, system_det = solve_and_det(system, mask * jnp.dot(st.rows, a_p, precision=HIGHEST))
+        r = mask * r
+        independent = (jnp.abs(system_det) > eps**2) & jnp.all(jnp.isfinite(r))
         r = jnp.where(independent, r, 0.0)
         z = a_p - jnp.dot(st.rows.T, r, precision=HIGHEST)
         curvature = jnp.dot(z, a_p)
@@ -304,12 +303,16 @@ def _newton_kkt(values, s, lam, keys, active):
     c, jac = active_values(s), jax.jacfwd(active_values)(s)
     hess = jax.hessian(lambda x: jnp.dot(lam, active_values(x)))(s)
     eye = jnp.eye(3, dtype=dtype)
-    system = jnp.block([[eye - hess, -jac.T], [jac, jnp.diag(1 - mask)]])
-    rhs = -jnp.concatenate([s - jnp.dot(jac.T, lam, precision=HIGHEST), c + (1 - mask) * lam])
-    usable = jnp.abs(jnp.linalg.det(system)) > jnp.finfo(dtype).eps ** 2
-    step = jnp.linalg.solve(jnp.where(usable, system, jnp.eye(6, dtype=dtype)), rhs)
-    step = jnp.where(usable, step, 0.0)
-    return s + step[:3], lam + step[3:]
+    # The KKT system [[A, -Jᵀ], [J, D]] [ds; dlam] = [r_s; r_c], A = I - hess (>= I: the
+    # constraints are concave), D = diag(1 - mask), by its Schur complement S = D + J A⁻¹ Jᵀ
+    # (det = det A det S): three 3 x 3 eliminations instead of one 6 x 6.
+    r_s, r_c = jnp.dot(jac.T, lam, precision=HIGHEST) - s, -(c + (1 - mask) * lam)
+    w, det_a = solve_and_det(eye - hess, jnp.concatenate([r_s[:, None], jac.T], axis=1))
+    schur = jnp.diag(1 - mask) + jnp.dot(jac, w[:, 1:], precision=HIGHEST)
+    usable = jnp.abs(det_a * det(schur)) > jnp.finfo(dtype).eps ** 2
+    dlam = solve(jnp.where(usable, schur, eye), r_c - jnp.dot(jac, w[:, 0], precision=HIGHEST))
+    ds = w[:, 0] + jnp.dot(w[:, 1:], dlam, precision=HIGHEST)
+    return s + jnp.where(usable, ds, 0.0), lam + jnp.where(usable, dlam, 0.0)
 
 
 def contact_forces(

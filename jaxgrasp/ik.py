@@ -30,6 +30,7 @@ from jaxgrasp.hand import (
     jacobian_columns,
     reciprocal,
 )
+from jaxgrasp.linalg import solve
 
 SEED_FRACTIONS = np.array(
     [[0.5, 0.5], [0.5, 0.15], [0.5, 0.85], [0.15, 0.5], [0.85, 0.5], [0.5, 0.0]]
@@ -156,14 +157,14 @@ def _solution_derivative(kin: FingerChains, finger, q: jax.Array, lo, hi, q_mid)
     gram = jac @ jac.T
     eps = jnp.finfo(dtype).eps * jnp.trace(gram)
     eye3, n_joints = jnp.eye(3, dtype=dtype), q.shape[0]
-    mu = -jnp.linalg.solve(gram + eps * eye3, jac @ ((q - q_mid) * free))
+    mu = -solve(gram + eps * eye3, jac @ ((q - q_mid) * free))
     both_free = free[:, None] * free[None, :]
     lagrangian_hessian = jnp.eye(n_joints, dtype=dtype) + both_free * jnp.einsum(
         "k,kij->ij", mu, hess
     )
     kkt = jnp.block([[lagrangian_hessian, jac.T], [jac, -eps * eye3]])
     rhs = jnp.concatenate([jnp.zeros((n_joints, 3), dtype), eye3])
-    return jnp.linalg.solve(kkt, rhs)[:n_joints]
+    return solve(kkt, rhs)[:n_joints]
 
 
 @jax.custom_jvp
