@@ -9,6 +9,29 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+#: xdist groups (``--dist loadgroup``): a module's tests run in one worker (module fixtures are
+#: built once); modules named here share a worker with the others of their group, because they
+#: reuse each other's compiled programs (`test_determinism.test_synthesize` compiles the GA that
+#: `test_paper`'s runs use).
+GROUPS = {"test_determinism": "paper_ga", "test_paper": "paper_ga"}
+#: Groups scheduled first, longest first (minutes of compile and GA runs on 2 cores), so that
+#: no long group starts last.
+LONG_FIRST = ["paper_ga", "test_planner", "test_notebooks", "test_memetic", "test_forces",
+              "test_properties"]
+
+
+def _group(item) -> str:
+    return GROUPS.get(item.path.stem, item.path.stem)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Mark every test with its xdist group and put the long groups first (stable order)."""
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(_group(item), len(rank)))
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+
 
 @pytest.fixture(scope="session")
 def lms():

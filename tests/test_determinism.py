@@ -1,10 +1,12 @@
 """Determinism: the same key gives bit-identical results; saved results record versions.
 
 `evaluate` (and the key-driven bounds of `make_problem`), `synthesize`, `synthesize_many` and
-`plan` each run twice with one key on the session's cylinder problem. The GA is tiny and the
-planner's GA batch (`synthesize_many` of `gaiting.N_ASSIGNMENTS` problems) is the one
-`test_synthesize_many` compiles, so the planner reuses it. The GA tests are `slow`: their
-compiles take 1–2.5 min each on the 2-core CI machine.
+`plan` each run twice with one key on the session's cylinder problem. A GA compile costs
+0.5–1 min on the 2-core CI machine, so each GA program here is also used elsewhere:
+`synthesize` runs the paper's GA, the program of `test_paper`'s 80 runs (A1 = 1 here: about 55
+generations a run); `synthesize_many` runs a tiny GA on `gaiting.N_ASSIGNMENTS` problems in the
+planner's batch, the one the plans here (same GA) run for their initial grasp. The GA tests are
+`slow`.
 """
 
 import dataclasses
@@ -23,6 +25,7 @@ from jaxgrasp.ga import GAConfig, run_keys
 from jaxgrasp.plan import Plan
 from jaxgrasp.problem import make_problem
 
+FORCES_ONLY = (1.0, 0.0, 0.0)  # A1 = 1: the paper's GA stops after about 55 generations
 GA = GAConfig(pop_size=8, n_parents=4, n_elite=2, max_generations=4, stable_generations=0)
 PLANNER = gaiting.PlannerConfig(regrasp_runs=1, candidates=4, max_regrasps=0, ga=GA)
 
@@ -55,19 +58,21 @@ def test_evaluate_and_bounds(lms, cylinder, cylinder_problem):
 
 @pytest.mark.slow
 def test_synthesize(cylinder_problem):
-    first, again = (synthesis.synthesize(cylinder_problem, jax.random.key(1), GA)
-                    for _ in range(2))
+    problem = cylinder_problem.replace(weights=jnp.asarray(FORCES_ONLY,
+                                                           cylinder_problem.weights.dtype))
+    first, again = (synthesis.synthesize(problem, jax.random.key(1)) for _ in range(2))
     _assert_identical(first, again)
-    other = synthesis.synthesize(cylinder_problem, jax.random.key(2), GA)
+    other = synthesis.synthesize(problem, jax.random.key(2))
     assert not np.array_equal(np.asarray(other.population), np.asarray(first.population))
 
 
 @pytest.mark.slow
 def test_synthesize_many(cylinder_problem):
-    """Batched problems (here: μ per run) as the planner runs them."""
+    """Batched problems (here: μ per run) as the planner batches them (`check_holds`)."""
     obj = cylinder_problem.obj
     problems = synthesis.stack_problems([
-        cylinder_problem.replace(obj=dataclasses.replace(obj, mu=jnp.asarray(m, obj.mu.dtype)))
+        cylinder_problem.replace(obj=dataclasses.replace(obj, mu=jnp.asarray(m, obj.mu.dtype)),
+                                 check_holds=True)
         for m in np.linspace(0.3, 0.6, gaiting.N_ASSIGNMENTS)])
     keys = run_keys(jax.random.key(3), gaiting.N_ASSIGNMENTS)
     first, again = (synthesis.synthesize_many(problems, keys, GA, batched_problem=True)

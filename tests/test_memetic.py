@@ -137,11 +137,12 @@ def feasible_grasp(problem, key):
     return np.asarray(x[ok[0]], np.float64)
 
 
-@pytest.mark.x64
 def test_grasp_gradient_matches_central_differences(cylinder_problem):
     """d(A . costs)/d(genes) at a feasible grasp: reverse mode through decode, IK (implicit),
     manipulability and the force QP (implicit), against central differences; float64, with the
-    IK run to convergence (60 iterations) so that its output is the solution it differentiates."""
+    IK run to convergence (60 iterations) so that its output is the solution it differentiates.
+    Float64 in either CI run (`jax.enable_x64` here), so not in the `x64` rerun: there it cost
+    50 s of CPU to repeat the same float64 check."""
     grasp = feasible_grasp(cylinder_problem, jax.random.key(4))
     with jax.enable_x64(True):
         problem = as_float64(cylinder_problem).replace(ik_iterations=60)

@@ -1,9 +1,14 @@
 """The paper's results (issue 5, point 4 a–e) as tests; the full measurement, tables and figures
-are `benchmarks/paper_results.py`, whose criteria these tests use.
+are `benchmarks/paper_results.py`, whose criteria, seeds and keys these tests use.
 
 Cylinder Ø 30 mm, 20 g, μ = 1/3, vertical at the grasp centre, end caps forbidden (the
-`cylinder_problem` fixture). The runs of a, b and c are one batched `synthesize_many` call (one
-compile), the parallelepiped's 16 runs another; both are module fixtures.
+`cylinder_problem` fixture). Every run is one `synthesize` call of the paper's GA (G_max 1000,
+stopped by its stability test after 46–380 generations) with the key of its run in the script's
+batched calls (`run_keys(key(1), R)`). One run at a time costs a run only its own generations:
+a batched call computes all its runs until the slowest stops, 2.3x the generations of the
+cylinder's runs (32 x 333 + 32 x 169 against 7,083 in all; the CPU's rows per second are the
+same). The cylinder's compile is the one `test_determinism.test_synthesize` made (same problem
+structure, same config); the parallelepiped compiles its own. Runs are module fixtures.
 """
 
 import dataclasses
@@ -15,21 +20,35 @@ import numpy as np
 import pytest
 
 from benchmarks import paper_results as pr
-from jaxgrasp import ga
+from jaxgrasp import ga, synthesis
 from jaxgrasp.fitness import Evaluation
 from jaxgrasp.hand import finger_tip_jacobian, manipulability
 
 
+def one_by_one(problem, weights_per_run, key=1):
+    """Run r: ``synthesize(problem with weights_per_run[r], fold_in(key(key), r))`` (as run r of
+    `pr.run_seeds`). Returns the runs' `Synthesis` stacked (R, ...), on the host."""
+    keys = ga.run_keys(jax.random.key(key), len(weights_per_run))
+    runs = [synthesis.synthesize(pr.with_weights(problem, w), k)
+            for w, k in zip(weights_per_run, keys, strict=True)]
+    return jax.tree.map(lambda *leaves: np.stack(leaves), *jax.device_get(runs))
+
+
 @pytest.fixture(scope="module")
 def cylinder_runs(cylinder_problem):
-    """Parts a, b, c: {part: Synthesis}, the seeds of each part as in the script."""
-    return pr.run_parts(cylinder_problem)
+    """Parts a, b, c: {part: Synthesis}, with the keys of `pr.run_parts` (a and b: runs 0–15
+    and 16–31 of one call, c: runs 0–31 of another)."""
+    ab = one_by_one(cylinder_problem, [pr.WEIGHTS[p] for p in "ab" for _ in range(pr.SEEDS[p])])
+    split = pr.SEEDS["a"]
+    return {"a": jax.tree.map(lambda x: x[:split], ab),
+            "b": jax.tree.map(lambda x: x[split:], ab),
+            "c": one_by_one(cylinder_problem, [pr.WEIGHTS["c"]] * pr.SEEDS["c"])}
 
 
 @pytest.fixture(scope="module")
 def box_runs(lms):
     problem = pr.paper_problem(lms, pr.paper_box(lms), pr.WEIGHTS["d"])
-    return pr.run_seeds(problem, [pr.WEIGHTS["d"]] * pr.SEEDS["d"])
+    return one_by_one(problem, [pr.WEIGHTS["d"]] * pr.SEEDS["d"])
 
 
 @pytest.fixture(scope="module")

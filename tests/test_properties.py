@@ -32,8 +32,9 @@ PROPERTY_SETTINGS = settings(
     max_examples=6, deadline=None, derandomize=True, database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
-#: Extra forbidden regions per kind (the cylinder's caps come with the session fixture).
-REGIONS = {"box": (objects.face(2, 1),)}
+#: Forbidden regions per kind (the cylinder's caps come with the session fixture). The box's
+#: top and bottom are those of `test_paper`'s parallelepiped: one compiled evaluator for both.
+REGIONS = {"box": (objects.caps(),)}
 
 
 def _dtype():
