@@ -98,8 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distance", type=float, default=0.03, help="total translation (m)")
     p.add_argument("--step", type=float, help="step: degrees (rotate) or metres (translate)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lookahead", action="store_true",
-                   help="prefer regrasps that can continue the task furthest (beyond the paper)")
+    p.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
+                   help="prefer grasps that can continue the task furthest (beyond the paper; "
+                        "default on)")
     p.add_argument("--out", default="out", help="output folder (plan.json, plan.png, plan.gif)")
     p.add_argument("--no-figures", action="store_true", help="write plan.json only")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -16,10 +16,15 @@ better" and rank exactly as the paper's formula intends by minimising
 
 so the GA maximises F_paper. The terms are not clipped: a grasp better than the sampled bounds
 scores below 0 in that term. An infeasible grasp has F = +inf and at least one reason bit.
+
+Beyond the paper (the planner's lookahead): a problem with H ahead poses of its task adds
+A4·(1 − reach/H), where `reach` counts the poses the grasp follows before a finger's IK fails
+or a joint comes to its limit, so that the GA prefers grasps that let the task go on.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import NamedTuple
 
@@ -67,6 +72,8 @@ class Evaluation(NamedTuple):
     forces: Shape (3, 3), each finger's force on the object, hand frame.
     force_closure: Shape () bool. closure_margin: Shape (). qp_status: Shape () int.
     min_clearance: Shape (), smallest clearance among checked capsule pairs (m).
+    reach: Shape () int32, how many of the problem's ahead poses the grasp follows (`reach`;
+      0 when the problem has none).
     """
 
     fitness: jnp.ndarray
@@ -89,6 +96,7 @@ class Evaluation(NamedTuple):
     closure_margin: jnp.ndarray
     qp_status: jnp.ndarray
     min_clearance: jnp.ndarray
+    reach: jnp.ndarray
 
 
 def external_wrench(problem) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -240,7 +248,37 @@ def evaluate_contacts(
         closure_margin=margin,
         qp_status=qp.status,
         min_clearance=jnp.minimum(jnp.minimum(obj_gap, finger_gap), palm_gap),
+        reach=jnp.zeros((), jnp.int32),
     )
+
+
+def reach(problem, fingers, contacts: chrom.Contacts, q: jnp.ndarray) -> jnp.ndarray:
+    """How many of the task's next poses (`problem.ahead_pos`, `ahead_quat`) a grasp follows.
+
+    The contacts (object frame) stay fixed on the object; at each pose in turn every finger's
+    IK, warm-started from the previous pose (`q`, Shape (3, J), first), must converge with
+    the joints `limit_margin` inside their limits. Counts the poses before the first failure.
+    Shape () int32.
+    """
+    kin, dtype = problem.kin, problem.q_rest.dtype
+    radius, lo, hi = (jnp.asarray(a, dtype)[fingers] for a in (kin.tip_radius, kin.q_lo, kin.q_hi))
+    solve = jax.vmap(lambda f, t, q0: ik.finger_ik(kin, f, t, q0, restarts=0,
+                                                   iterations=problem.ik_iterations,
+                                                   tol=problem.ik_tol))
+
+    def step(carry, pose):
+        q, alive, count = carry
+        obj = dataclasses.replace(problem.obj, pos=pose[0], quat=pose[1])
+        points = jax.vmap(partial(objects.to_hand, obj))(contacts.points)
+        normals = jax.vmap(partial(objects.rotate_to_hand, obj))(contacts.normals)
+        sol = solve(fingers, points + radius[:, None] * normals, q)
+        room = jnp.minimum(sol.q - lo, hi - sol.q)
+        inside = jnp.all(room >= problem.limit_margin)
+        alive = alive & jnp.all(sol.success) & inside
+        return (sol.q, alive, count + alive.astype(jnp.int32)), None
+
+    start = (q, jnp.ones((), bool), jnp.zeros((), jnp.int32))
+    return jax.lax.scan(step, start, (problem.ahead_pos, problem.ahead_quat))[0][2]
 
 
 def decode(problem, chromosome: jnp.ndarray) -> chrom.Contacts:
@@ -267,9 +305,13 @@ def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
         extra |= jnp.where(_holds_fail(problem, contacts), REASON_BIT["gait_hold"], 0)
     bits = ev.reasons | extra.astype(jnp.int32)
     feasible = bits == 0
-    return ev._replace(
-        reasons=bits, feasible=feasible, fitness=jnp.where(feasible, ev.fitness, jnp.inf)
-    )
+    score = ev.fitness
+    horizon = problem.ahead_pos.shape[0]
+    if horizon:
+        steps = reach(problem, problem.fingers, contacts, ev.q)
+        score = score + problem.reach_weight * (1 - steps / horizon)
+        ev = ev._replace(reach=steps)
+    return ev._replace(reasons=bits, feasible=feasible, fitness=jnp.where(feasible, score, jnp.inf))
 
 
 #: One compiled `jit(vmap(evaluate_one))` per batch shape: use it directly for large fixed N.

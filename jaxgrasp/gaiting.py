@@ -64,7 +64,10 @@ class PlannerConfig:
     candidates: how many of the best candidates the gaiting search examines.
     lift_height: lift-off height above a contact along its normal (m).
     path_samples: collision samples per path segment.
-    lookahead: prefer the candidate that can continue the task furthest (beyond the paper).
+    lookahead: prefer grasps that can continue the task furthest (beyond the paper): the GA
+      scores how far each grasp of its population follows the task's next poses (every
+      `reach_stride`-th of the next `window`, weight `reach_weight`; `fitness.reach`), and the
+      gaiting search takes the candidate that tracks furthest.
     max_regrasps: give up after this many regrasps.
     max_in_place: regrasps allowed in a row at one pose when no new grasp can go on at once
       (the next regrasp starts from the new grasp there).
@@ -76,7 +79,9 @@ class PlannerConfig:
     candidates: int = 24
     lift_height: float = 0.01
     path_samples: int = 6
-    lookahead: bool = False
+    lookahead: bool = True
+    reach_stride: int = 4
+    reach_weight: float = 1.0
     max_regrasps: int = 40
     max_in_place: int = 2
     window: int = 32
@@ -424,7 +429,7 @@ def initial_grasp(problem, key, config: PlannerConfig, ahead=None):
     With `config.lookahead` and `ahead` (the first window of poses), the run whose best grasp
     tracks the task furthest wins (ties: fitness).
     """
-    runs, _ = _synthesize(config, key, [problem] * N_ASSIGNMENTS)
+    runs, _ = _synthesize(config, key, [with_ahead(problem, config, ahead)] * N_ASSIGNMENTS)
     fit = np.asarray(runs.evaluation.fitness)
     order = np.argsort(fit, kind="stable")
     if config.lookahead and ahead is not None and np.isfinite(fit).any():
@@ -523,6 +528,17 @@ def _add_track(builder, grasp, amplitude, pos, quat, q_full, ev):
                 ev.force_closure, ev.closure_margin)
 
 
+def with_ahead(problem, config: PlannerConfig, ahead):
+    """`problem` whose GA fitness scores the reach along `ahead` (poses (W, 3), (W, 4)), every
+    `config.reach_stride`-th pose, when `config.lookahead` (else `problem` itself)."""
+    if not config.lookahead or ahead is None:
+        return problem
+    stride, dtype = config.reach_stride, problem.q_rest.dtype
+    poss, quats = (jnp.asarray(np.asarray(a)[stride - 1 :: stride], dtype) for a in ahead)
+    return problem.replace(ahead_pos=poss, ahead_quat=quats,
+                           reach_weight=jnp.asarray(config.reach_weight, dtype))
+
+
 def _synthesize(config: PlannerConfig, key, problems):
     """`config.regrasp_runs` GA runs of each problem, batched (the planner's one GA batch).
 
@@ -580,8 +596,9 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     normals = np.tile([0.0, 0.0, 1.0], (n_fingers, 1))
     points[grasp.fingers] = grasp.points
     normals[grasp.fingers] = grasp.normals
-    runs, problems = _synthesize(config, key,
-                                 regrasp_problems(problem, options, q_full, points, normals))
+    runs, problems = _synthesize(config, key, [
+        with_ahead(p, config, ahead)
+        for p in regrasp_problems(problem, options, q_full, points, normals)])
     pop = np.asarray(runs.population).reshape(-1, 7)
     fit = np.asarray(runs.population_fitness).reshape(-1)
     pop_run = np.repeat(np.arange(runs.population.shape[0]), runs.population.shape[1])

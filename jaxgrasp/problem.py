@@ -58,6 +58,10 @@ class GraspProblem:
         relocated, as rows of the pool (P1, P2, P3 decoded, `kept_points` 0–2, the leaving
         contact); `holds_active` (Shape (2,) bool) says which are used. Checked (force
         closure and forces) only when `check_holds`.
+      ahead_pos, ahead_quat: Shape (H, 3), (H, 4), the object's next poses along a task (hand
+        frame; H = 0: none). With H > 0 every grasp is followed through them (`fitness.reach`)
+        and scores ``reach_weight · (1 − reach / H)`` more: the planner's lookahead criterion.
+      reach_weight: Shape (), the weight of that term.
       weights: Shape (3,), (A1, A2, A3).
       t_lo, t_hi: Shape (3,), normalisation bounds T_min, T_max of (T1, T2, T3).
       gravity: Shape (3,), in the hand frame.
@@ -90,6 +94,9 @@ class GraspProblem:
     leaving_normal: jnp.ndarray
     holds: jnp.ndarray
     holds_active: jnp.ndarray
+    ahead_pos: jnp.ndarray
+    ahead_quat: jnp.ndarray
+    reach_weight: jnp.ndarray
     weights: jnp.ndarray
     t_lo: jnp.ndarray
     t_hi: jnp.ndarray
@@ -281,6 +288,9 @@ def make_problem(
         leaving_normal=as_array([0.0, 0.0, 1.0]),
         holds=jnp.zeros((2, 3), jnp.int32),
         holds_active=jnp.zeros(2, bool),
+        ahead_pos=as_array(np.zeros((0, 3))),
+        ahead_quat=as_array(np.zeros((0, 4))),
+        reach_weight=as_array(0.0),
         weights=as_array(resolve_weights(weights)),
         t_lo=as_array(np.zeros(3)),
         t_hi=as_array(np.ones(3)),

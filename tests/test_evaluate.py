@@ -119,3 +119,36 @@ def test_parameter_changes_do_not_recompile(cylinder_problem, population):
     for v in variants:
         evaluate(v, x[:16]).fitness.block_until_ready()
     assert fitness.evaluate_batch._cache_size() == compiled
+
+
+def test_reach_follows_the_task_as_tracking_does(cylinder_problem):
+    """The lookahead term: F gains exactly A4·(1 − reach/H); the poses counted in `reach` are
+    followed by the planner's tracking (`gaiting.track`, full evaluation warm-started along
+    the task) with no IK or joint-limit failure; a task that stays put is followed all along."""
+    from jaxgrasp import gaiting
+
+    p = cylinder_problem
+    x = chrom.sample(jax.random.key(2), p.obj.shape, 512, p.gene_lo, p.gene_hi,
+                     p.nominal_angles, p.angle_spread)
+    x = x[np.flatnonzero(np.asarray(evaluate(p, x).feasible))[:32]]
+    task = gaiting.rotation_task([0, 0, 1], np.radians(64), np.asarray(p.obj.pos), np.radians(2))
+    _, poss, quats = gaiting.task_poses(task, p.obj.pos, p.obj.quat)
+    config = gaiting.PlannerConfig(reach_weight=0.7)
+    ahead = gaiting.with_ahead(p, config, (poss, quats))
+    horizon = ahead.ahead_pos.shape[0]
+    base, scored = evaluate(p, x), evaluate(ahead, x)
+    reach = np.asarray(scored.reach)
+    assert horizon == 8 and reach.min() < reach.max() <= horizon, reach
+    np.testing.assert_array_equal(scored.feasible, base.feasible)
+    np.testing.assert_allclose(np.asarray(scored.fitness) - np.asarray(base.fitness),
+                               0.7 * (1 - reach / horizon), atol=1e-5)
+    lost = REASON_BIT["ik_failed"] | REASON_BIT["joint_limit"]
+    for i in range(x.shape[0]):
+        row = jax.tree.map(lambda a, i=i: a[i], base)
+        contacts = chrom.Contacts(row.contacts_object, row.normals_object, jnp.ones(3, bool))
+        evs = gaiting.track(p, p.fingers, contacts, row.q, jnp.asarray(ahead.ahead_pos),
+                            jnp.asarray(ahead.ahead_quat))
+        assert not np.any(np.asarray(evs.reasons)[: reach[i]] & lost), (i, reach[i])
+    still = ahead.replace(ahead_pos=jnp.broadcast_to(p.obj.pos, ahead.ahead_pos.shape),
+                          ahead_quat=jnp.broadcast_to(p.obj.quat, ahead.ahead_quat.shape))
+    assert (np.asarray(evaluate(still, x).reach) == horizon).all()
