@@ -7,7 +7,9 @@ vertical axis by 180° (``--quick``: 60°) in steps of 2°, and the 30 mm vertic
 keys: the first plan of the process pays the compiles (tracking scan, GA batch, gait search),
 so ``compile_s`` is the first plan's time minus the median of the others (``run_s``; the
 issue's target is 5 s for the 180° rotation on the 2-core CPU). Amplitude reached, regrasps
-and gaiting steps are recorded per plan. JSON: ``results/plan-<platform>.json``.
+and gaiting steps are recorded per plan. ``--no-lookahead`` plans without the lookahead
+criterion (`PlannerConfig.lookahead`), to compare the regrasps it takes. JSON:
+``results/plan-<platform>.json`` (``plan-no-lookahead-<platform>.json``).
 """
 
 from __future__ import annotations
@@ -40,11 +42,13 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="60 deg and 10 mm")
     parser.add_argument("--seeds", type=int, default=3, help="plans per task (>= 2)")
+    parser.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
+                        help="the planner's lookahead (compare the regrasps with and without)")
     args = parser.parse_args(argv)
     hand = load_hand("lms")
     obj = make_object("cylinder", pos=hand.grasp_centre, forbidden=(caps(),))
     problem = make_problem(hand, obj, key=jax.random.key(0))
-    config = gaiting.PlannerConfig(lookahead=True)
+    config = gaiting.PlannerConfig(lookahead=args.lookahead)
     rows = []
     for name, task in tasks(np.asarray(obj.pos), args.quick).items():
         plans = []
@@ -66,7 +70,8 @@ def main(argv=None) -> dict:
                      "regrasps": statistics.median(p["regrasps"] for p in plans[1:]),
                      "plans": plans})
     print_table(rows, ["task", "compile_s", "run_s", "completed", "of", "regrasps"])
-    path = save("plan", {"quick": args.quick, "lookahead": True, "rows": rows})
+    path = save("plan" if args.lookahead else "plan-no-lookahead",
+                {"quick": args.quick, "lookahead": args.lookahead, "rows": rows})
     print(f"saved {path}")
     return {"rows": rows}
 
