@@ -25,7 +25,11 @@ others, after the free finger is placed, while the three other fingers hold the 
 themselves. Every candidate's sequence is checked in one batched call; each candidate with a
 feasible sequence is tracked ahead through the next window of the task (one batched scan)
 and must go on for at least one step. The choice: fewest moves, then GA fitness, then the
-closure margin; with `lookahead` (beyond the paper), the candidate that goes furthest first.
+closure margin; with `lookahead` (beyond the paper), the GA itself scores how far each grasp
+follows the task (`fitness.reach`) and the candidate that goes furthest comes first.
+
+When no regrasp is feasible at the limit (a finger at its limit may leave no room for the
+one that replaces it), the planner goes back a few tracked steps and tries there.
 """
 
 from __future__ import annotations
@@ -71,6 +75,9 @@ class PlannerConfig:
     max_regrasps: give up after this many regrasps.
     max_in_place: regrasps allowed in a row at one pose when no new grasp can go on at once
       (the next regrasp starts from the new grasp there).
+    retreat_steps, max_retreats: when no regrasp is found at a limit, go back this many
+      tracked steps (never past the last regrasp) and try there, up to `max_retreats` times:
+      a finger at its limit may leave no room for the one that replaces it.
     window: tracking (and lookahead) steps per compiled scan.
     ga: the GA's configuration.
     """
@@ -84,6 +91,8 @@ class PlannerConfig:
     reach_weight: float = 1.0
     max_regrasps: int = 40
     max_in_place: int = 2
+    retreat_steps: int = 4
+    max_retreats: int = 3
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=200)
@@ -472,6 +481,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     pos, quat, amplitude = np.asarray(problem.obj.pos), np.asarray(problem.obj.quat), 0.0
     _add_track(builder, grasp, amplitude, pos, quat, q_full, ev0)
     index, stuck_at, in_place = 0, -1, 0
+    tracked = []  # _Tracked of every step since the last regrasp (the poses to retreat to)
     while index < len(amps):
         valid = min(config.window, len(amps) - index)
         evs = track(problem, jnp.asarray(grasp.fingers), _contacts(grasp), jnp.asarray(grasp.q),
@@ -484,6 +494,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
             q_full = ev.q_full.reshape(q_full.shape)
             pos, quat, amplitude = poss[index + k], quats[index + k], amps[index + k]
             _add_track(builder, grasp, amplitude, pos, quat, q_full, ev)
+            tracked.append(_Tracked(index + k + 1, pos, quat, amplitude, q_full, evs.q[k],
+                                    len(builder.steps)))
         if bad > 0:
             grasp.q = evs.q[bad - 1]
         index += bad
@@ -498,16 +510,25 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
         if regrasps >= config.max_regrasps:
             failure = f"stopped after {regrasps} regrasps"
             break
-        key, sub = jax.random.split(key)
-        here = _at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
-        ahead = (_window(poss, index, config.window), _window(quats, index, config.window))
-        found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead,
-                         in_place < config.max_in_place)
+        for retreat in range(config.max_retreats + 1):
+            key, sub = jax.random.split(key)
+            here = _at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
+            ahead = (_window(poss, index, config.window), _window(quats, index, config.window))
+            found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead,
+                             in_place < config.max_in_place)
+            if not isinstance(found, str) or len(tracked) <= config.retreat_steps:
+                break
+            if retreat < config.max_retreats:  # no regrasp here: go back along the track
+                del tracked[len(tracked) - config.retreat_steps :]
+                back = tracked[-1]
+                del builder.steps[back.n_steps :]
+                index, pos, quat, amplitude, q_full = back[:5]
+                grasp.q = back.grasp_q
         if isinstance(found, str):
             failure = f"no feasible regrasp at {format_amplitude(amplitude, task.unit)}: {found}"
             break
         grasp, free, q_full, moves = found
-        regrasps, stuck_at = regrasps + 1, index
+        regrasps, stuck_at, tracked = regrasps + 1, index, []
         for mv in moves:
             builder.add(mv[0], amplitude, pos, quat, *mv[1:])
         # The free finger is held where the gait left it (home, or its lift-off waypoint).
@@ -516,6 +537,19 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
                                   q_rest=problem.q_rest.at[free].set(
                                       jnp.asarray(q_full[free], problem.q_rest.dtype)))
     return _finish(hand, problem, task, builder, limits, regrasps, start, failure)
+
+
+class _Tracked(NamedTuple):
+    """A tracked step the planner may retreat to: the next task index, the object pose and
+    amplitude, the hand posture (F, J), the grasping fingers' q (3, J), the plan's length."""
+
+    index: int
+    pos: np.ndarray
+    quat: np.ndarray
+    amplitude: float
+    q_full: np.ndarray
+    grasp_q: np.ndarray
+    n_steps: int
 
 
 def _add_track(builder, grasp, amplitude, pos, quat, q_full, ev):

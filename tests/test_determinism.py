@@ -27,7 +27,8 @@ from jaxgrasp.problem import make_problem
 
 FORCES_ONLY = (1.0, 0.0, 0.0)  # A1 = 1: the paper's GA stops after about 55 generations
 GA = GAConfig(pop_size=8, n_parents=4, n_elite=2, max_generations=4, stable_generations=0)
-PLANNER = gaiting.PlannerConfig(regrasp_runs=1, candidates=4, max_regrasps=0, ga=GA)
+PLANNER = gaiting.PlannerConfig(regrasp_runs=1, candidates=4, max_regrasps=0, lookahead=False,
+                                 ga=GA)  # no lookahead: the GA batch of test_synthesize_many
 
 
 def _assert_identical(a, b):
