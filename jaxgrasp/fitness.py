@@ -113,7 +113,8 @@ def external_wrench(problem) -> tuple[jnp.ndarray, jnp.ndarray]:
 def holding(problem, points: jnp.ndarray, normals: jnp.ndarray):
     """Whether three contacts (object frame, (3, 3) each) hold the object alone.
 
-    Force closure and a solved force QP. Returns (ok, closure margin, forces (3, 3) hand frame).
+    Force closure with at least `problem.min_closure_margin` and a solved force QP.
+    Returns (ok, closure margin, forces (3, 3) hand frame).
     """
     obj = problem.obj
     p_h = jax.vmap(partial(objects.to_hand, obj))(points)
@@ -121,7 +122,8 @@ def holding(problem, points: jnp.ndarray, normals: jnp.ndarray):
     fc, margin = closure.force_closure(p_h, -n_h, obj.mu)
     wrench, com = external_wrench(problem)
     qp = forces.contact_forces(p_h, -n_h, obj.mu, wrench, com, config=problem.force_config)
-    return fc & (qp.status == forces.SOLVED), margin, qp.forces
+    holds = fc & (margin >= problem.min_closure_margin) & (qp.status == forces.SOLVED)
+    return holds, margin, qp.forces
 
 
 def _holds_fail(problem, contacts: chrom.Contacts) -> jnp.ndarray:
@@ -209,7 +211,7 @@ def evaluate_contacts(
     bits |= flag("forbidden_region", jnp.any(forbidden))
 
     fc, margin = closure.force_closure(points_h, -normals_h, obj.mu)
-    bits |= flag("no_force_closure", ~fc)
+    bits |= flag("no_force_closure", ~fc | (margin < problem.min_closure_margin))
     wrench, com = external_wrench(problem)
     qp = forces.contact_forces(
         points_h, -normals_h, obj.mu, wrench, com, config=problem.force_config

@@ -77,7 +77,11 @@ class PlannerConfig:
       (the next regrasp starts from the new grasp there).
     retreat_steps, max_retreats: when no regrasp is found at a limit, go back this many
       tracked steps (never past the last regrasp) and try there, up to `max_retreats` times:
-      a finger at its limit may leave no room for the one that replaces it.
+      a finger at its limit may leave no room for the one that replaces it. When none works
+      the plan ends at the furthest tracked pose.
+    min_closure_margin: the least force-closure margin of every holding grasp (tracked,
+      synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
+      of force closure hold in theory only.
     window: tracking (and lookahead) steps per compiled scan.
     ga: the GA's configuration.
     """
@@ -91,6 +95,7 @@ class PlannerConfig:
     reach_weight: float = 1.0
     max_regrasps: int = 40
     max_in_place: int = 2
+    min_closure_margin: float = 0.01
     retreat_steps: int = 4
     max_retreats: int = 3
     window: int = 32
@@ -463,6 +468,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     """
     config = config or PlannerConfig()
     start = time.perf_counter()
+    problem = problem.replace(min_closure_margin=jnp.asarray(
+        max(config.min_closure_margin, float(problem.min_closure_margin)), problem.q_rest.dtype))
     amps, poss, quats = task_poses(task, problem.obj.pos, problem.obj.quat)
     builder = _Builder(hand)
     limits, regrasps, failure = [], 0, None
@@ -510,6 +517,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
         if regrasps >= config.max_regrasps:
             failure = f"stopped after {regrasps} regrasps"
             break
+        furthest = (list(builder.steps), index, pos, quat, amplitude, q_full, grasp.q)
         for retreat in range(config.max_retreats + 1):
             key, sub = jax.random.split(key)
             here = _at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
@@ -524,7 +532,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
                 del builder.steps[back.n_steps :]
                 index, pos, quat, amplitude, q_full = back[:5]
                 grasp.q = back.grasp_q
-        if isinstance(found, str):
+        if isinstance(found, str):  # the plan ends where tracking went furthest
+            builder.steps, index, pos, quat, amplitude, q_full, grasp.q = furthest
             failure = f"no feasible regrasp at {format_amplitude(amplitude, task.unit)}: {found}"
             break
         grasp, free, q_full, moves = found

@@ -74,6 +74,8 @@ class GraspProblem:
       capsule_pairs: Shape (2, P) int, the capsule pairs of different fingers to check.
       margin: collision margin (m).
       limit_margin: how close (rad) to a joint limit a grasp may be.
+      min_closure_margin: the least force-closure margin (`closure.force_closure`, the sine of
+        the widest cone of internal forces, in [0, 1)) a holding grasp needs; 0: force closure.
       ik_tol: IK success tolerance (m).
       force_config: the contact-force solver's settings (`ForceConfig`: facets, cone kind and
         iterations static; the minimum normal force f_min traced).
@@ -109,6 +111,7 @@ class GraspProblem:
     capsule_pairs: jnp.ndarray
     margin: jnp.ndarray
     limit_margin: jnp.ndarray
+    min_closure_margin: jnp.ndarray
     ik_tol: jnp.ndarray
     force_config: ForceConfig
     ik_iterations: int = _field(static=True)
@@ -245,6 +248,7 @@ def make_problem(
     angle_spread: float = 0.3,
     margin: float = 1e-3,
     limit_margin: float = 0.01,
+    min_closure_margin: float = 0.0,
     ik_tol: float = 1e-4,
     f_min: float = 0.0,
     force_config: ForceConfig | None = None,
@@ -267,6 +271,8 @@ def make_problem(
     for name, v in (("margin", margin), ("limit_margin", limit_margin), ("f_min", f_min)):
         if not np.isfinite(v) or v < 0:
             raise ParameterError(f"{name} must be finite and >= 0; got {v}")
+    if not 0 <= min_closure_margin < 1:  # also rejects NaN
+        raise ParameterError(f"min_closure_margin must be in [0, 1); got {min_closure_margin}")
     if not np.isfinite(ik_tol) or ik_tol <= 0:
         raise ParameterError(f"ik_tol must be > 0; got {ik_tol}")
     gene_lo, gene_hi = chrom.bounds(obj.shape, a)
@@ -303,6 +309,7 @@ def make_problem(
         capsule_pairs=jnp.asarray(capsule_pairs(hand)),
         margin=as_array(margin),
         limit_margin=as_array(limit_margin),
+        min_closure_margin=as_array(min_closure_margin),
         ik_tol=as_array(ik_tol),
         force_config=dataclasses.replace(force_config or ForceConfig(), f_min=as_array(f_min)),
         ik_iterations=int(ik_iterations),

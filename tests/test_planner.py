@@ -20,14 +20,45 @@ from jaxgrasp.plan import Plan
 CONTACT_TOL = 5e-4  # m, the issue's 0.5 mm
 
 
+#: One regrasp at most, short GA runs: the tests check the plan's steps, not its reach.
+CONFIG = gaiting.PlannerConfig(regrasp_runs=1, candidates=8, max_regrasps=1,
+                               ga=GAConfig.paper().replace(max_generations=60))
+
+
+def _rotation(problem, degrees):
+    return gaiting.rotation_task([0, 0, 1], np.radians(degrees), np.asarray(problem.obj.pos),
+                                 np.radians(2))
+
+
 @pytest.fixture(scope="module")
 def rotation_plan(lms, cylinder_problem):
-    task = gaiting.rotation_task([0, 0, 1], np.radians(40), np.asarray(cylinder_problem.obj.pos),
-                                 np.radians(2))
-    # One regrasp at most, short GA runs: the test checks the plan's steps, not its reach.
-    config = gaiting.PlannerConfig(regrasp_runs=1, candidates=8, max_regrasps=1,
-                                   ga=GAConfig.paper().replace(max_generations=60))
-    return gaiting.plan(lms, cylinder_problem, task, jax.random.key(0), config)
+    return gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 40), jax.random.key(0),
+                        CONFIG)
+
+
+def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, monkeypatch):
+    """With every regrasp failing, the planner tries at the limit, then `max_retreats` times
+    `retreat_steps` steps earlier, and the plan ends at the furthest tracked pose."""
+    tried = []
+
+    def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
+        tried.append(np.asarray(problem.obj.quat))
+        return "none (test)"
+
+    monkeypatch.setattr(gaiting, "_regrasp", no_regrasp)
+    task = _rotation(cylinder_problem, 120)
+    plan = gaiting.plan(lms, cylinder_problem, task, jax.random.key(0), CONFIG)
+    s = plan.summary
+    assert len(s.limits) == 1 and "none (test)" in s.failure, s.failure
+    assert len(tried) == CONFIG.max_retreats + 1
+    amps, _, quats = gaiting.task_poses(task, cylinder_problem.obj.pos, cylinder_problem.obj.quat)
+    angles = [np.degrees(amps[np.argmin(np.abs(quats - q).sum(axis=1))]) for q in tried]
+    limit = np.degrees(s.limits[0].amplitude)
+    np.testing.assert_allclose(np.diff([limit - 2] + angles),
+                               [0] + [-2 * CONFIG.retreat_steps] * CONFIG.max_retreats, atol=1e-3)
+    assert plan.steps[-1].kind == "track"
+    assert np.degrees(plan.steps[-1].amplitude) == pytest.approx(angles[0], abs=1e-3)
+    assert np.degrees(s.amplitude_reached) == pytest.approx(angles[0], abs=1e-3)
 
 
 def _tip_centres(hand, q16):
@@ -81,6 +112,9 @@ def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotati
         rot = np.asarray(quat_to_mat(step.object_quat))
         points = np.stack([step.object_pos + rot @ step.contacts[f] for f in holders])
         normals = np.stack([-(rot @ np.asarray(shape.normal(step.contacts[f]))) for f in holders])
+        # A grasp at the very edge of force closure (exact-cone margin 3e-4) fails with
+        # 32-facet pyramids, hence the planner's `min_closure_margin`, checked here too.
+        assert step.margin >= CONFIG.min_closure_margin - 1e-6, step.kind
         eps = ferrari_canny_l1(points, normals, mu, points.mean(axis=0), facets=32,
                                torque_scale=0.015)
         assert eps > 0, step.kind
