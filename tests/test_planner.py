@@ -10,7 +10,7 @@ import jax
 import mujoco
 import numpy as np
 import pytest
-from reference_grasp import ferrari_canny_l1
+from reference_grasp import exact_closure_margins, ferrari_canny_l1
 
 from jaxgrasp import gaiting
 from jaxgrasp.ga import GAConfig
@@ -100,7 +100,8 @@ def test_joint_limits(lms, rotation_plan):
 
 
 def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan):
-    """Every step with three or more contacts holds with a positive Ferrari–Canny ε."""
+    """Every step with three or more contacts holds: its Ferrari–Canny ε (qhull) is positive,
+    or 0 (the origin on the pyramids' hull) with the exact cones' margin positive."""
     shape = cylinder_problem.obj.shape
     mu = float(cylinder_problem.obj.mu)
     for step in rotation_plan.steps:
@@ -112,12 +113,15 @@ def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotati
         rot = np.asarray(quat_to_mat(step.object_quat))
         points = np.stack([step.object_pos + rot @ step.contacts[f] for f in holders])
         normals = np.stack([-(rot @ np.asarray(shape.normal(step.contacts[f]))) for f in holders])
-        # A grasp at the very edge of force closure (exact-cone margin 3e-4) fails with
-        # 32-facet pyramids, hence the planner's `min_closure_margin`, checked here too.
         assert step.margin >= CONFIG.min_closure_margin - 1e-6, step.kind
+        # The pyramids are inscribed in the cones: qhull must never find the origin outside
+        # their hull. With lateral contacts (horizontal normals through the axis) it lies
+        # exactly on the hull's boundary (ε = ±1e-17, also at 64 facets), which proves
+        # nothing either way, so the exact cones (clarabel SOCP) must then hold it strictly.
         eps = ferrari_canny_l1(points, normals, mu, points.mean(axis=0), facets=32,
                                torque_scale=0.015)
-        assert eps > 0, step.kind
+        exact = exact_closure_margins(points[None], normals[None], np.array([mu]), 0.015)[0]
+        assert eps > -1e-9 and (eps > 1e-9 or exact > 0), (step.kind, eps, exact)
 
 
 def test_json_round_trip(rotation_plan, tmp_path):
