@@ -116,18 +116,21 @@ def _handle_signal(signum, frame):
 
 
 def _configure_jax() -> None:
-    """A persistent compilation cache (~/.cache/jaxgrasp/xla, or $JAXGRASP_CACHE).
+    """A persistent compilation cache (~/.cache/jaxgrasp/xla, or $JAXGRASP_CACHE; empty: none).
 
     Compiling the evaluator, the GA and the planner's scans takes minutes on a small CPU; the
-    cache makes a second run of the same command start at once.
+    cache makes a second run of the same command start at once. A cache directory the caller
+    already configured is kept.
     """
     import os
     from pathlib import Path
 
     import jax
 
-    cache = Path(os.environ.get("JAXGRASP_CACHE", Path.home() / ".cache" / "jaxgrasp" / "xla"))
-    jax.config.update("jax_compilation_cache_dir", str(cache))
+    cache = os.environ.get("JAXGRASP_CACHE", str(Path.home() / ".cache" / "jaxgrasp" / "xla"))
+    if not cache or jax.config.jax_compilation_cache_dir:
+        return
+    jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 

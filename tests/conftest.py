@@ -4,6 +4,10 @@ import os
 
 # Quicker XLA CPU compiles (LLVM -O0: about 4x faster, same run time); set before jax starts.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
+# No persistent compilation cache in the tests (the CLI, run in-process, would turn one on in
+# ~/.cache for the rest of the worker): twice a worker that had run the CLI tests computed one
+# shape's ray casts with another shape's compiled program (see docs/status.md).
+os.environ["JAXGRASP_CACHE"] = ""
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
