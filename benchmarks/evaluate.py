@@ -8,7 +8,8 @@ counts once, so it is a lower bound), the achieved fraction of the device's fp32
 listed in `FP32_PEAK`), peak memory. Above `UNCHUNKED_MAX` the batch runs in equal chunks of
 at most `UNCHUNKED_MAX` rows through `lax.map` (`sharding.chunked`); chunked and unchunked
 results are compared at the largest unchunked N (`check_chunked` says what "equal" means in
-float32). The reference evaluator (`benchmarks/reference.py`, a Python loop over grasps) runs
+float32). At one N (`STAGE_N`) each stage of the evaluation runs alone on the full
+evaluation's intermediate values (`stage_times`): where the time goes. The reference evaluator (`benchmarks/reference.py`, a Python loop over grasps) runs
 on a few hundred of the same grasps in the same process: ``speedup`` is the ratio of the rates.
 JSON: ``results/evaluate-<platform>.json``.
 """
@@ -31,7 +32,7 @@ from benchmarks.reference import (
     reference_evaluate,
 )
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import fitness, forces
+from jaxgrasp import closure, fitness, forces, hand, ik, objects
 from jaxgrasp.hand import load_hand
 from jaxgrasp.objects import caps, make_object
 from jaxgrasp.problem import make_problem
@@ -49,6 +50,8 @@ CHUNK_AGREEMENT = 0.999  # fraction of each float field's elements within CHUNK_
 QP_FIELDS = ("fitness", "t1", "costs", "forces")  # compared only where the QP is solved
 #: Normalisation bounds (T_min, T_max): fixed, they change no work and skip an estimate.
 T_BOUNDS = ((0.0, 0.0, 0.0), (1.0, 0.1, 10.0))
+#: Batch of the stage breakdown (the CPU's unchunked maximum there).
+STAGE_N = min(UNCHUNKED_MAX, 100_000)
 
 
 def cylinder_problem(hand):
@@ -104,6 +107,51 @@ def measure(problem, n: int, repeats: int) -> dict:
         "fp32_peak_fraction": flops / t["run_s"] / peak if peak else None,
         "loadavg": os.getloadavg()[0], **peak_memory(),
     }
+
+
+def stage_times(problem, n: int, repeats: int) -> list[dict]:
+    """Run time of each stage of `fitness.evaluate_one` alone, batched over `n` grasps.
+
+    Each stage takes the full evaluation's intermediate values (contacts, postures), so it
+    does the same work as inside the evaluation; XLA fuses across stages there, so the parts
+    need not add up to the whole.
+    """
+    x = population(problem, n)
+    ev = jax.jit(evaluator(None))(problem, x)
+    kin, fingers, obj = problem.kin, problem.fingers, problem.obj
+    radius = jax.numpy.asarray(kin.tip_radius, x.dtype)[fingers]
+    targets = ev.contacts_hand + radius[None, :, None] * ev.normals_hand
+    touching = jax.numpy.zeros(problem.q_rest.shape[0], bool).at[fingers].set(True)
+    wrench, com = fitness.external_wrench(problem)
+    q_mid = 0.5 * (jax.numpy.asarray(kin.q_lo, x.dtype) + jax.numpy.asarray(kin.q_hi, x.dtype))
+    per_grasp = {
+        "decode (3 ray casts)": (lambda x: fitness.decode(problem, x), x),
+        "finger IK (3 fingers)": (lambda t: jax.vmap(lambda f, ti: ik.finger_ik(
+            kin, f, ti, q_mid[f], iterations=problem.ik_iterations, tol=problem.ik_tol))(
+                fingers, t), targets),
+        "clearances (capsules)": (lambda q: fitness.clearances(
+            problem, q.reshape(problem.q_rest.shape), touching), ev.q_full),
+        "forbidden regions": (lambda p, nn: jax.vmap(
+            lambda a, b: objects.forbidden_mask(obj, a, b))(p, nn),
+            ev.contacts_object, ev.normals_object),
+        "force closure": (lambda p, nn: closure.force_closure(p, -nn, obj.mu),
+                          ev.contacts_hand, ev.normals_hand),
+        "force QP": (lambda p, nn: forces.contact_forces(p, -nn, obj.mu, wrench, com,
+                                                         config=problem.force_config),
+                     ev.contacts_hand, ev.normals_hand),
+        "Jacobians + manipulability": (lambda q: jax.vmap(lambda f, qi: hand.manipulability(
+            hand.finger_tip_jacobian(kin, f, qi)))(fingers, q), ev.q),
+        "whole evaluation": (lambda x: fitness.evaluate_one(problem, x), x),
+    }
+    rows = []
+    for name, (fn, *args) in per_grasp.items():
+        t = time_jitted(jax.vmap(fn), *args, repeats=repeats)
+        rows.append({"stage": name, "batch": n, "compile_s": t["compile_s"],
+                     "run_s": t["run_s"], "per_s": n / t["run_s"]})
+    whole = rows[-1]["run_s"]
+    for row in rows:
+        row["fraction_of_whole"] = row["run_s"] / whole
+    return rows
 
 
 def check_chunked(problem, n: int) -> dict:
@@ -179,6 +227,8 @@ def main(argv=None) -> dict:
         rows.append(measure(problem, n, args.repeats))
         print(f"N = {n}: compile {rows[-1]['compile_s']:.1f} s, "
               f"{rows[-1]['evals_per_s']:.3g} evaluations/s", flush=True)
+    stages = stage_times(problem, min(STAGE_N, max(sizes)), args.repeats)
+    print_table(stages, ["stage", "batch", "compile_s", "run_s", "per_s", "fraction_of_whole"])
     check_n = min(max(sizes), UNCHUNKED_MAX)
     check = check_chunked(problem, check_n)
     ref = reference_rate(hand, problem, 100 if args.quick else 300)
@@ -196,7 +246,7 @@ def main(argv=None) -> dict:
         print(f"WARNING: fewer than {CHUNK_AGREEMENT} of {outside} within {CHUNK_RTOL} "
               "between chunked and unchunked batches")
     payload = {"quick": args.quick, "versions": versions(), "problem": "cylinder, LMS, float32",
-               "rows": rows, "reference": ref,
+               "rows": rows, "stages": stages, "reference": ref,
                "chunked_check": {"batch": check_n, "chunks": 4, "rtol": CHUNK_RTOL, **check}}
     print(f"saved {save('evaluate', payload)}")
     return payload

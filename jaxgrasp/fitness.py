@@ -171,6 +171,8 @@ def evaluate_contacts(
     """Evaluate three contacts (object frame) held by `fingers` (Shape (3,) int), one grasp.
 
     `q_init` (Shape (3, J)) warm-starts the IK (the planner's tracking); mid-range otherwise.
+    The problem's `kept` roles start from their posture in `q_rest` (at a regrasp, the hand's
+    current one), so a finger that keeps its contact keeps its posture.
     """
     obj, kin = problem.obj, problem.kin
     # The hand's arrays are float64 NumPy: take them in the problem's dtype (x64 or not).
@@ -191,6 +193,7 @@ def evaluate_contacts(
     solve = jax.vmap(lambda f, t, q0: ik.finger_ik(kin, f, t, q0, iterations=problem.ik_iterations,
                                                    tol=problem.ik_tol))
     q0 = q_mid if q_init is None else q_init
+    q0 = jnp.where(problem.kept[:, None], problem.q_rest[fingers], q0)
     sol = solve(fingers, targets, q0)
     q = sol.q
     near_limit = jnp.any((q - lo < problem.limit_margin) | (hi - q < problem.limit_margin))

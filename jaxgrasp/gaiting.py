@@ -14,9 +14,11 @@ through while a staying finger is relocated are constraints of the GA (`GraspPro
 a candidate is one the gait can reach.
 
 Finger gaiting (Hong et al.'s finger rewind, as in the paper's Fig. 13): the free finger is
-placed on its new contact, the relocated fingers move one at a time (lift, move through a
-lift-off waypoint, place), and the leaving finger is lifted last (to its home posture when
-the way there is clear, else it stays at its lift-off waypoint) and becomes the free finger.
+placed on its new contact, the relocated fingers move one at a time (lift, move to above the
+new contact, place: straight in joint space, else through higher waypoints, else through
+the home posture, whichever way is clear first), and the leaving finger is lifted last (to
+its home posture when the way there is clear, else it stays at its lift-off waypoint) and
+becomes the free finger. A relocated finger lands in the posture the GA evaluated.
 While a finger is in the air the other three hold the object: they must be in force closure
 with feasible forces (the evaluator's test), within joint limits and collision-free; each
 moving finger's path through its waypoints is checked for collisions at sampled points. The
@@ -299,7 +301,7 @@ class _MoveRecord(NamedTuple):
     holders: jnp.ndarray  # (3,) the fingers holding the object meanwhile
     forces: jnp.ndarray  # (3, 3) their forces
     margin: jnp.ndarray
-    waypoints: jnp.ndarray  # (4, J): start, lift-off, approach, goal
+    waypoints: jnp.ndarray  # (6, J): start, lift-off, two via postures, approach, goal
     points: jnp.ndarray  # (F, 3) contacts after the move
     touching: jnp.ndarray  # (F,) after the move
     holding: jnp.ndarray  # (F,) during the move
@@ -308,19 +310,60 @@ class _MoveRecord(NamedTuple):
     checks: jnp.ndarray  # (5,) bool: hold, lift-off, reach, path, end posture (`MOVE_CHECKS`)
 
 
+#: The way from the lift-off waypoint to the goal: straight (in joint space) to the approach
+#: posture, else through postures `HIGH_LIFT` lifts above both contacts, else through the home
+#: posture. The approach: `lift` above the goal along the normal, else `LOW_LIFT` lifts, else
+#: the goal posture opened toward home by each of `RETRACTIONS` with its first joint (the
+#: abduction) kept, which moves the finger in its own plane: a finger placed beside a
+#: neighbour meets it when it lifts along a normal that leans out of that plane. The first
+#: clear way is taken.
+HIGH_LIFT = 3.0
+LOW_LIFT = 0.3
+RETRACTIONS = (0.2, 0.4)
+
+
+def _transfer(problem, lift, n_samples, q_full, finger, touching, contacts, q_path):
+    """The first clear way of one relocation, or the first way. Returns (waypoints (6, J),
+    whether that way is clear and its approach posture reached).
+
+    contacts: (start point, start normal, goal point, goal normal), object frame. q_path:
+    (start, lift-off, goal, home) postures, Shape (J,) each.
+    """
+    p0, n0, p1, n1 = contacts
+    q_start, q_up, q_goal, q_home = q_path
+    approach = [_finger_ik(problem, finger, p1, n1, h * lift, q_goal) for h in (1.0, LOW_LIFT)]
+    opened = q_goal + (q_home - q_goal).at[0].set(0.0) * jnp.asarray(RETRACTIONS)[:, None]
+    approach += [(q, jnp.array(True)) for q in opened]
+    high_up = _finger_ik(problem, finger, p0, n0, HIGH_LIFT * lift, q_up)[0]
+    high_down = _finger_ik(problem, finger, p1, n1, HIGH_LIFT * lift, approach[0][0])[0]
+    ways, reached = [], []
+    for via in ((q_up, None), (high_up, high_down), (q_home, q_home)):
+        for q_down, down_ok in approach:
+            ways.append(jnp.stack([q_start, q_up, via[0], q_down if via[1] is None else via[1],
+                                   q_down, q_goal]))
+            reached.append(down_ok)
+    ways = jnp.stack(ways)
+    clear = jax.vmap(lambda w: _path_clear(problem, q_full, finger, w, touching, n_samples))(ways)
+    good = clear & jnp.stack(reached)
+    return ways[jnp.argmax(good)], jnp.any(good)
+
+
 def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, new_normals):
     """Check one gaiting sequence. Returns (ok, min margin, per-move records, final posture).
 
     state: contacts (F, 3), normals (F, 3) object frame, touching (F,), posture (F, J), and
     the home posture (F, J) a finger that leaves the grasp returns to, when it can; else it
-    stays at its lift-off waypoint.
+    stays at its lift-off waypoint. A relocated finger's goal posture is the one the GA
+    evaluated (IK from mid-range), approached from `lift` above along the contact normal.
     """
     points, normals, touching, q_full, home = state
-    ok, worst = jnp.array(True), jnp.array(jnp.inf, points.dtype)
-    records_ = []
-    for m in range(movers.shape[0]):
-        active = movers[m] >= 0
-        finger = jnp.maximum(movers[m], 0)
+    dtype = points.dtype
+    q_mid = 0.5 * (jnp.asarray(problem.kin.q_lo, dtype) + jnp.asarray(problem.kin.q_hi, dtype))
+
+    def move(carry, mover):
+        points, normals, touching, q_full, ok, worst = carry
+        active = mover >= 0
+        finger = jnp.maximum(mover, 0)
         joins = jnp.any(new_fingers == finger)
         role = jnp.argmax(new_fingers == finger)
         goal_p, goal_n = new_points[role], new_normals[role]
@@ -332,22 +375,25 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
         q_up, up_ok = _finger_ik(problem, finger, points[finger], normals[finger], lift, q_start)
         q_up = jnp.where(touching[finger], q_up, q_start)
         up_ok = up_ok | ~touching[finger]
-        q_down, down_ok = _finger_ik(problem, finger, goal_p, goal_n, lift, q_up)
-        q_goal, goal_ok = _finger_ik(problem, finger, goal_p, goal_n, 0.0, q_down)
+        q_goal, goal_ok = _finger_ik(problem, finger, goal_p, goal_n, 0.0, q_mid[finger])
         new_touching = holders_mask.at[finger].set(joins)
         q_home = home[finger]
-        to_home = jnp.stack([q_start, q_up, q_home, q_home])
+        to_home = jnp.stack([q_start, q_up, q_up, q_up, q_home, q_home])
         home_ok = (_path_clear(problem, q_full, finger, to_home, holders_mask, n_samples)
                    & _posture_clear(problem, q_full.at[finger].set(q_home), new_touching))
         q_away = jnp.where(home_ok, q_home, q_up)
-        q_down = jnp.where(joins, q_down, q_away)
-        q_goal = jnp.where(joins, q_goal, q_away)
-        reach_ok = jnp.where(joins, down_ok & goal_ok, True)
-        waypoints = jnp.stack([q_start, q_up, q_down, q_goal])
-        path_ok = _path_clear(problem, q_full, finger, waypoints, holders_mask, n_samples)
+        relocation, relocation_ok = _transfer(
+            problem, lift, n_samples, q_full, finger, holders_mask,
+            (points[finger], normals[finger], goal_p, goal_n),
+            (q_start, q_up, q_goal, q_home))
+        leaving = jnp.stack([q_start, q_up, q_up, q_up, q_away, q_away])
+        waypoints = jnp.where(joins, relocation, leaving)
+        reach_ok = jnp.where(joins, goal_ok, True)
+        path_ok = jnp.where(joins, relocation_ok,
+                            _path_clear(problem, q_full, finger, leaving, holders_mask, n_samples))
         next_points = jnp.where(joins, points.at[finger].set(goal_p), points)
         next_normals = jnp.where(joins, normals.at[finger].set(goal_n), normals)
-        new_q = q_full.at[finger].set(q_goal)
+        new_q = q_full.at[finger].set(waypoints[-1])
         end_ok = _posture_clear(problem, new_q, new_touching)
         move_ok = hold_ok & up_ok & reach_ok & path_ok & end_ok
         ok &= move_ok | ~active
@@ -357,11 +403,14 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
         normals = jnp.where(active, next_normals, normals)
         touching = jnp.where(active, new_touching, touching)
         q_full = jnp.where(active, new_q, q_full)
-        records_.append(_MoveRecord(jnp.where(active, finger, -1), holders, hold_forces, margin,
-                                    waypoints, points, touching, holders_mask, was_touching, joins,
-                                    jnp.stack([hold_ok, up_ok, reach_ok, path_ok, end_ok])))
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *records_)
-    return ok, worst, stacked, q_full
+        record = _MoveRecord(jnp.where(active, finger, -1), holders, hold_forces, margin,
+                             waypoints, points, touching, holders_mask, was_touching, joins,
+                             jnp.stack([hold_ok, up_ok, reach_ok, path_ok, end_ok]))
+        return (points, normals, touching, q_full, ok, worst), record
+
+    init = (points, normals, touching, q_full, jnp.array(True), jnp.array(jnp.inf, dtype))
+    (*_, q_full, ok, worst), records = jax.lax.scan(move, init, movers)
+    return ok, worst, records, q_full
 
 
 @partial(jax.jit, static_argnames=("lift", "n_samples"))
@@ -597,9 +646,10 @@ def _synthesize(config: PlannerConfig, key, problems):
 def regrasp_problems(problem, options: RegraspOptions, q_full, points, normals) -> list:
     """One GA problem per regrasp option, at the hand's posture `q_full` (F, J).
 
-    points, normals: (F, 3) the touching fingers' contacts (object frame). The leaving finger
-    is held at its posture and touches the object (a candidate must clear it while the free
-    finger is placed); the kept roles keep their contacts; the gait's holds are checked.
+    points, normals: (F, 3) the touching fingers' contacts (object frame). Every finger starts
+    from its posture in `q_full`: the leaving finger is held there and touches the object (a
+    candidate must clear it while the free finger is placed); the kept roles keep their
+    contacts and postures; the gait's holds are checked.
     """
     dtype = problem.q_rest.dtype
     as_array = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -609,7 +659,7 @@ def regrasp_problems(problem, options: RegraspOptions, q_full, points, normals) 
         out.append(problem.replace(
             fingers=jnp.asarray(fingers, jnp.int32), free_finger=jnp.asarray(left, jnp.int32),
             free_touching=jnp.asarray(True),
-            q_rest=problem.q_rest.at[left].set(as_array(q_full[left])),
+            q_rest=as_array(q_full),
             kept=jnp.asarray(options.kept[o]), kept_points=as_array(points[fingers]),
             kept_normals=as_array(normals[fingers]), leaving_point=as_array(points[left]),
             leaving_normal=as_array(normals[left]), holds=jnp.asarray(options.holds[o]),
@@ -717,7 +767,11 @@ def _why_no_gait(recs, movers) -> str:
 
 
 def _expand_moves(rec: _MoveRecord, q_full):
-    """Plan steps (builder.add arguments after the pose) of a chosen gaiting sequence."""
+    """Plan steps (builder.add arguments after the pose) of a chosen gaiting sequence.
+
+    A move is a lift (from a contact), one "move" step per distinct via and approach
+    posture, and a place (onto the new contact).
+    """
     q = np.array(q_full, float)
     out = []
     for m in range(len(rec.finger)):
@@ -728,13 +782,16 @@ def _expand_moves(rec: _MoveRecord, q_full):
         holding = rec.holding[m]
         points = rec.points[m]
         common = (forces_by, True, float(rec.margin[m]), f)
+        start, up, *through, goal = rec.waypoints[m]
         if rec.was_touching[m]:
-            q[f] = rec.waypoints[m][1]
+            q[f] = up
             out.append(("lift", q.copy(), points, holding, *common))
-        q[f] = rec.waypoints[m][2]
-        out.append(("move", q.copy(), points, holding, *common))
+        for via in through:
+            if not np.allclose(via, q[f]):
+                q[f] = via
+                out.append(("move", q.copy(), points, holding, *common))
         if rec.joins[m]:
-            q[f] = rec.waypoints[m][3]
+            q[f] = goal
             placed = dict(forces_by)
             placed[f] = np.zeros(3)
             out.append(("place", q.copy(), points, rec.touching[m], placed, True,

@@ -183,3 +183,27 @@ def test_kept_roles_and_gait_holds(cylinder_problem):
     assert bool(jax.jit(fitness._holds_fail)(bunched, fixed))  # two contacts: cannot
     ok, _, f = fitness.holding(p, jnp.asarray(r * normals, dtype), jnp.asarray(normals, dtype))
     assert bool(ok) and np.allclose(np.linalg.norm(np.asarray(f), axis=1), 0.207, rtol=0.05)
+
+
+def test_gait_moves_expand_to_lift_vias_and_place():
+    """A relocation's six waypoints become lift, one move per distinct via and approach
+    posture, and place; the leaving finger's become lift and move (no place)."""
+    J, F = 4, 4
+    q = lambda v: np.full(J, float(v))  # noqa: E731
+    relocate = [q(0), q(1), q(1), q(2), q(3), q(4)]  # start, lift-off, vias (one repeats), ...
+    leave = [q(0), q(5), q(5), q(5), q(6), q(6)]
+    points = np.zeros((2, F, 3))
+    rec = gaiting._MoveRecord(
+        finger=np.array([1, 2]), holders=np.array([[0, 2, 3], [0, 1, 3]]),
+        forces=np.ones((2, 3, 3)), margin=np.array([0.1, 0.2]),
+        waypoints=np.stack([relocate, leave]), points=points,
+        touching=np.array([[1, 1, 1, 1], [1, 1, 0, 1]], bool),
+        holding=np.array([[1, 0, 1, 1], [1, 1, 0, 1]], bool),
+        was_touching=np.array([True, True]), joins=np.array([True, False]),
+        checks=np.ones((2, 5), bool))
+    steps, q_end = gaiting._expand_moves(rec, np.zeros((F, J)))
+    kinds = [(s[0], int(s[-1]), float(s[1][s[-1]][0])) for s in steps]
+    assert kinds == [("lift", 1, 1.0), ("move", 1, 2.0), ("move", 1, 3.0), ("place", 1, 4.0),
+                     ("lift", 2, 5.0), ("move", 2, 6.0)]
+    np.testing.assert_array_equal(q_end[1], q(4))
+    np.testing.assert_array_equal(q_end[2], q(6))
