@@ -21,10 +21,12 @@ The paper's pseudo-code, and how each line is implemented here (``N = pop_size``
   ``n_parents`` (12) best are the parents.
 * **011–015, crossover.** Random pairs of two distinct parents are crossed with probability
   ``p_crossover`` (otherwise the children are copies of the parents); a pair is accepted only
-  if *both* children are feasible (line 013), until ``N`` children are formed. Batched: a
-  round makes ``oversample * N`` candidate children at once and keeps the first accepted
-  pairs; at most ``max_retries + 1`` rounds. Slots still empty after the last round keep the
-  parents (they are feasible).
+  if *both* children are feasible (line 013), until ``N`` children are formed. Batched: the
+  first round makes ``oversample * N`` candidate children at once and keeps the first
+  accepted pairs; each further round (at most ``max_retries``) makes ``retry_oversample * N``,
+  enough for the few pairs missing (under vmap a round that one run needs is paid by every
+  run of the batch). Slots still empty after the last round keep the parents (they are
+  feasible).
 * **016, elitism.** The pseudo-code does not say how the ``N`` children and the "6 best"
   make the new population. Here: the ``n_elite`` (6) best of the previous population compete
   with the ``N`` children, the ``N`` best of these ``N + n_elite`` form the new population, and
@@ -48,10 +50,11 @@ Genes live in the box ``[lo, hi]``: an ordinary gene is reflected at the bounds,
 gene lives on the circle ``[lo, hi)`` of period ``hi - lo``, is wrapped, and is blended along
 the short arc.
 
-Cost and counting: a generation makes one fitness call of ``oversample * N`` rows per crossover
-round (one round unless feasible children are rare) and one of ``N - n_elite`` rows for the
-mutants. ``evaluations`` counts every row passed to ``fitness_fn``, ``retries`` every round
-drawn beyond the first (initial population and crossover). Under ``jax.vmap`` (``evolve_many``)
+Cost and counting: a generation makes one fitness call of ``oversample * N`` rows for its first
+crossover round, one of ``retry_oversample * N`` per further round (none unless feasible
+children are rare) and one of ``N - n_elite`` rows for the mutants. ``evaluations`` counts
+every row passed to ``fitness_fn``, ``retries`` every round drawn beyond the first (initial
+population and crossover). Under ``jax.vmap`` (``evolve_many``)
 each ``while_loop`` runs until its slowest run stops; finished runs are frozen (their state no
 longer changes), so a batched run follows the same trajectory as the run alone (its floats may
 differ by rounding where vmap changes how XLA computes ``fitness_fn``).
@@ -99,6 +102,7 @@ class GAConfig:
     stable_rtol: float = 1e-3
     oversample: int = 4  # candidates drawn per round, as a multiple of pop_size
     max_retries: int = 8  # extra crossover rounds when a round gave too few feasible pairs
+    retry_oversample: int = 1  # candidates drawn per extra crossover round, x pop_size
     max_init_retries: int = 63  # extra rounds for the initial population
     mutation_scale_min: float = 1e-3  # Gaussian std, log-uniform in [min, max] * (hi - lo)
     mutation_scale_max: float = 0.3
@@ -131,6 +135,10 @@ class GAConfig:
             (self.stable_rtol >= 0.0, f"stable_rtol must be >= 0, got {self.stable_rtol}"),
             (self.oversample >= 1, f"oversample must be >= 1, got {self.oversample}"),
             (self.max_retries >= 0, f"max_retries must be >= 0, got {self.max_retries}"),
+            (
+                self.retry_oversample >= 1,
+                f"retry_oversample must be >= 1, got {self.retry_oversample}",
+            ),
             (
                 self.max_init_retries >= 0,
                 f"max_init_retries must be >= 0, got {self.max_init_retries}",
@@ -322,31 +330,33 @@ def _evaluate(fitness_fn: FitnessFn, x: jax.Array) -> tuple[jax.Array, jax.Array
     return jnp.where(feasible, fitness, jnp.inf), feasible
 
 
-def _draw_until_full(round_keys, draw, items, item_fitness):
+def _draw_until_full(round_keys, draw, items, item_fitness, retry_draw=None):
     """Fill ``items`` (S, ...) with the first accepted candidates of up to one draw per key.
 
     ``round_keys``: (max_rounds,) keys. ``draw(key) -> (candidates (M, ...), fitness (M, ...),
-    accepted (M,))``. Slots never filled keep their initial content. Returns
+    accepted (M,))`` makes the first round, ``retry_draw`` (same signature, any M; default
+    ``draw``) the others. Slots never filled keep their initial content. Returns
     ``(items, item_fitness, filled, rounds)``.
     """
     slots, max_rounds = items.shape[0], round_keys.shape[0]
 
-    def unfinished(carry):
-        rounds, filled, _, _ = carry
-        return (filled < slots) & (rounds < max_rounds)
-
-    def one_round(carry):
+    def one_round(make, carry):
         rounds, filled, items, item_fitness = carry
-        candidates, fitness, accepted = draw(round_keys[rounds])
+        candidates, fitness, accepted = make(round_keys[rounds])
         slot = jnp.where(accepted, filled + jnp.cumsum(accepted) - 1, slots)
         items = items.at[slot].set(candidates, mode="drop")
         item_fitness = item_fitness.at[slot].set(fitness, mode="drop")
         filled = jnp.minimum(filled + jnp.sum(accepted, dtype=jnp.int32), slots)
         return rounds + 1, filled, items, item_fitness
 
+    def unfinished(carry):
+        rounds, filled, _, _ = carry
+        return (filled < slots) & (rounds < max_rounds)
+
     zero = jnp.zeros((), jnp.int32)
+    first = one_round(draw, (zero, zero, items, item_fitness))
     rounds, filled, items, item_fitness = jax.lax.while_loop(
-        unfinished, one_round, (zero, zero, items, item_fitness)
+        unfinished, partial(one_round, retry_draw or draw), first
     )
     return items, item_fitness, filled, rounds
 
@@ -417,9 +427,8 @@ def _crossover(round_keys, parents, parent_fitness, fitness_fn, space: _Space, c
     """
     n_parents, n_genes = parents.shape
     n_pairs = config.n_children // 2
-    pairs_per_round = config.oversample * n_pairs
 
-    def draw(k):
+    def draw(pairs_per_round, k):
         u = jax.random.uniform(k, (pairs_per_round, 3 + 2 * n_genes), parents.dtype)
         first = jnp.minimum(jnp.floor(u[:, 0] * n_parents).astype(jnp.int32), n_parents - 1)
         shift = 1 + jnp.minimum(
@@ -438,7 +447,8 @@ def _crossover(round_keys, parents, parent_fitness, fitness_fn, space: _Space, c
 
     fallback = jnp.resize(jnp.arange(n_parents), (n_pairs, 2))
     children, fitness, _, rounds = _draw_until_full(
-        round_keys, draw, parents[fallback], parent_fitness[fallback]
+        round_keys, partial(draw, config.oversample * n_pairs), parents[fallback],
+        parent_fitness[fallback], retry_draw=partial(draw, config.retry_oversample * n_pairs)
     )
     return children.reshape(config.n_children, -1), fitness.reshape(-1), rounds
 
@@ -501,13 +511,14 @@ def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GA
         converged = (generation >= window) & (past - best <= config.stable_rtol * jnp.abs(past))
     else:
         converged = jnp.zeros((), bool)
-    evaluations_per_round = config.oversample * config.n_children
+    retry = config.retry_oversample
+    crossover_rows = (config.oversample + (rounds - 1) * retry) * config.n_children
     return dataclasses.replace(
         state,
         population=population,
         fitness=fitness,
         generation=generation,
-        evaluations=state.evaluations + rounds * evaluations_per_round + (n - config.n_elite),
+        evaluations=state.evaluations + crossover_rows + (n - config.n_elite),
         retries=state.retries + rounds - 1,
         history=history,
         converged=converged,
@@ -611,10 +622,10 @@ def evolve_many(
     The while_loops run until the slowest run stops; finished runs are frozen, so run ``r``
     follows ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone. The device computes
     every round for every run (masked), while ``evaluations`` counts a run's own rows only: a
-    crossover retry in any run costs the whole batch a round of ``oversample * N`` rows. With
-    many runs, prefer an ``oversample`` large enough that retries are rare (on the synthetic
-    tests, 4 gives 2e-4 retries per generation, 3 gives 2e-3) or ``max_retries = 0`` (a short
-    round then keeps parents, as after the last retry).
+    crossover retry in any run costs the whole batch a round of ``retry_oversample * N`` rows
+    (with 10,000 cylinder runs, some run retries in nearly every generation; hence the small
+    default retry round). ``max_retries = 0`` removes the retry rounds (a short round then
+    keeps parents, as after the last retry).
 
     Args:
       keys: one key per run (see ``run_keys``). Shape: (R,) typed keys or (R, 2) raw keys.
