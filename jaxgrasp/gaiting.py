@@ -310,13 +310,13 @@ class _MoveRecord(NamedTuple):
     checks: jnp.ndarray  # (5,) bool: hold, lift-off, reach, path, end posture (`MOVE_CHECKS`)
 
 
-#: The way from the lift-off waypoint to the goal: straight (in joint space) to the approach
-#: posture, else through postures `HIGH_LIFT` lifts above both contacts, else through the home
-#: posture. The approach: `lift` above the goal along the normal, else `LOW_LIFT` lifts, else
-#: the goal posture opened toward home by each of `RETRACTIONS` with its first joint (the
-#: abduction) kept, which moves the finger in its own plane: a finger placed beside a
-#: neighbour meets it when it lifts along a normal that leans out of that plane. The first
-#: clear way is taken.
+#: Off a contact (the lift-off and the approach waypoints, `_ways_off`): `lift` along the
+#: normal, else `LOW_LIFT` lifts, else the contact posture opened toward home by each of
+#: `RETRACTIONS` with its first joint (the abduction) kept, which moves the finger in its own
+#: plane: a finger beside a neighbour meets it when it lifts along a normal that leans out of
+#: that plane. Between them (`_transfer`): straight in joint space, else through postures
+#: `HIGH_LIFT` lifts above both contacts, else through the home posture. The first clear way
+#: is taken.
 HIGH_LIFT = 3.0
 LOW_LIFT = 0.3
 RETRACTIONS = (0.2, 0.4)
@@ -331,11 +331,10 @@ def _transfer(problem, lift, n_samples, q_full, finger, touching, contacts, q_pa
     """
     p0, n0, p1, n1 = contacts
     q_start, q_up, q_goal, q_home = q_path
-    approach = [_finger_ik(problem, finger, p1, n1, h * lift, q_goal) for h in (1.0, LOW_LIFT)]
-    opened = q_goal + (q_home - q_goal).at[0].set(0.0) * jnp.asarray(RETRACTIONS)[:, None]
-    approach += [(q, jnp.array(True)) for q in opened]
+    downs, down_reached = _ways_off(problem, lift, finger, p1, n1, q_goal, q_home)
+    approach = list(zip(downs, down_reached, strict=True))
     high_up = _finger_ik(problem, finger, p0, n0, HIGH_LIFT * lift, q_up)[0]
-    high_down = _finger_ik(problem, finger, p1, n1, HIGH_LIFT * lift, approach[0][0])[0]
+    high_down = _finger_ik(problem, finger, p1, n1, HIGH_LIFT * lift, downs[0])[0]
     ways, reached = [], []
     for via in ((q_up, None), (high_up, high_down), (q_home, q_home)):
         for q_down, down_ok in approach:
@@ -346,6 +345,33 @@ def _transfer(problem, lift, n_samples, q_full, finger, touching, contacts, q_pa
     clear = jax.vmap(lambda w: _path_clear(problem, q_full, finger, w, touching, n_samples))(ways)
     good = clear & jnp.stack(reached)
     return ways[jnp.argmax(good)], jnp.any(good)
+
+
+def _lift_off(problem, lift, n_samples, q_full, finger, touching, point, normal, q_home):
+    """The lift-off waypoint of a finger on `point`: the first of `_ways_off` whose way up,
+    the waypoint included, is clear. Returns (posture (J,), found)."""
+    q_start = q_full[finger]
+    ups, reached = _ways_off(problem, lift, finger, point, normal, q_start, q_home)
+
+    def clear(q):
+        return _path_clear(problem, q_full, finger, jnp.stack([q_start, q, q]), touching,
+                           n_samples)
+
+    ok = jax.vmap(clear)(ups) & reached
+    return ups[jnp.argmax(ok)], jnp.any(ok)
+
+
+def _ways_off(problem, lift, finger, point, normal, q_contact, q_home):
+    """Postures off a contact, in order of preference: `lift` along the normal, `LOW_LIFT`
+    lifts, then `q_contact` opened toward home by each of `RETRACTIONS`, abduction kept.
+    Returns (postures (4, J), reached (4,) bool)."""
+    along = [_finger_ik(problem, finger, point, normal, h * lift, q_contact)
+             for h in (1.0, LOW_LIFT)]
+    opened = q_contact + (q_home - q_contact).at[0].set(0.0) * jnp.asarray(RETRACTIONS)[:, None]
+    postures = jnp.concatenate([jnp.stack([q for q, _ in along]), opened])
+    reached = jnp.concatenate([jnp.stack([ok for _, ok in along]),
+                               jnp.ones(len(RETRACTIONS), bool)])
+    return postures, reached
 
 
 def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, new_normals):
@@ -372,7 +398,8 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
         hold_ok, margin, hold_forces = _holding(problem, holders, points, normals)
         was_touching = touching[finger]
         q_start = q_full[finger]
-        q_up, up_ok = _finger_ik(problem, finger, points[finger], normals[finger], lift, q_start)
+        q_up, up_ok = _lift_off(problem, lift, n_samples, q_full, finger, holders_mask,
+                                points[finger], normals[finger], home[finger])
         q_up = jnp.where(touching[finger], q_up, q_start)
         up_ok = up_ok | ~touching[finger]
         q_goal, goal_ok = _finger_ik(problem, finger, goal_p, goal_n, 0.0, q_mid[finger])
