@@ -9,8 +9,9 @@ listed in `FP32_PEAK`), peak memory. Above `UNCHUNKED_MAX` the batch runs in equ
 at most `UNCHUNKED_MAX` rows through `lax.map` (`sharding.chunked`); chunked and unchunked
 results are compared at the largest unchunked N (`check_chunked` says what "equal" means in
 float32). At one N (`STAGE_N`) each stage of the evaluation runs alone on the full
-evaluation's intermediate values (`stage_times`): where the time goes. The reference evaluator (`benchmarks/reference.py`, a Python loop over grasps) runs
-on a few hundred of the same grasps in the same process: ``speedup`` is the ratio of the rates.
+evaluation's intermediate values (`stage_times`): where the time goes. The reference
+evaluator (`benchmarks/reference.py`, a Python loop over grasps) runs on a few hundred of the
+same grasps in the same process: ``speedup`` is the ratio of the rates.
 JSON: ``results/evaluate-<platform>.json``.
 """
 
@@ -22,6 +23,7 @@ import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._common import peak_memory, print_table, save, time_jitted
@@ -119,11 +121,11 @@ def stage_times(problem, n: int, repeats: int) -> list[dict]:
     x = population(problem, n)
     ev = jax.jit(evaluator(None))(problem, x)
     kin, fingers, obj = problem.kin, problem.fingers, problem.obj
-    radius = jax.numpy.asarray(kin.tip_radius, x.dtype)[fingers]
+    radius = jnp.asarray(kin.tip_radius, x.dtype)[fingers]
     targets = ev.contacts_hand + radius[None, :, None] * ev.normals_hand
-    touching = jax.numpy.zeros(problem.q_rest.shape[0], bool).at[fingers].set(True)
+    touching = jnp.zeros(problem.q_rest.shape[0], bool).at[fingers].set(True)
     wrench, com = fitness.external_wrench(problem)
-    q_mid = 0.5 * (jax.numpy.asarray(kin.q_lo, x.dtype) + jax.numpy.asarray(kin.q_hi, x.dtype))
+    q_mid = 0.5 * (jnp.asarray(kin.q_lo, x.dtype) + jnp.asarray(kin.q_hi, x.dtype))
     per_grasp = {
         "decode (3 ray casts)": (lambda x: fitness.decode(problem, x), x),
         "finger IK (3 fingers)": (lambda t: jax.vmap(lambda f, ti: ik.finger_ik(

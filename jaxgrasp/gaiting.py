@@ -380,7 +380,7 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
     state: contacts (F, 3), normals (F, 3) object frame, touching (F,), posture (F, J), and
     the home posture (F, J) a finger that leaves the grasp returns to, when it can; else it
     stays at its lift-off waypoint. A relocated finger's goal posture is the one the GA
-    evaluated (IK from mid-range), approached from `lift` above along the contact normal.
+    evaluated (IK from mid-range), reached by the first clear way (`_transfer`).
     """
     points, normals, touching, q_full, home = state
     dtype = points.dtype
@@ -416,8 +416,8 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
         leaving = jnp.stack([q_start, q_up, q_up, q_up, q_away, q_away])
         waypoints = jnp.where(joins, relocation, leaving)
         reach_ok = jnp.where(joins, goal_ok, True)
-        path_ok = jnp.where(joins, relocation_ok,
-                            _path_clear(problem, q_full, finger, leaving, holders_mask, n_samples))
+        # The leaving finger's way is its lift-off (checked by `_lift_off`) or the way home.
+        path_ok = jnp.where(joins, relocation_ok, up_ok | home_ok)
         next_points = jnp.where(joins, points.at[finger].set(goal_p), points)
         next_normals = jnp.where(joins, normals.at[finger].set(goal_n), normals)
         new_q = q_full.at[finger].set(waypoints[-1])
