@@ -50,6 +50,7 @@ REASONS = (
     "qp_infeasible",
     "qp_not_converged",
     "gait_hold",
+    "gait_clash",
 )
 REASON_BIT = {name: 1 << i for i, name in enumerate(REASONS)}
 
@@ -133,6 +134,26 @@ def _holds_fail(problem, contacts: chrom.Contacts) -> jnp.ndarray:
                               problem.leaving_normal[None]])
     ok = jax.vmap(lambda rows: holding(problem, pool_p[rows], pool_n[rows])[0])(problem.holds)
     return jnp.any(problem.holds_active & ~ok)
+
+
+def gait_clash(problem, q_new: jnp.ndarray) -> jnp.ndarray:
+    """Whether a finger placed early meets a finger not yet moved, during the regrasp gait.
+
+    q_new: Shape (F, J), the new grasp's posture. Finger a stands at its new posture while
+    finger b is still at its current one (`problem.q_rest`) where `problem.placed_before[a, b]`;
+    their links must keep `problem.margin`. Shape () bool.
+    """
+    new = hand.link_capsules(problem.kin, q_new.reshape(-1))
+    old = hand.link_capsules(problem.kin, problem.q_rest.reshape(-1))
+    pair_i, pair_j = problem.capsule_pairs
+    early = jnp.concatenate([pair_i, pair_j])  # both orders: either capsule may be the new one
+    late = jnp.concatenate([pair_j, pair_i])
+    k = new.radius.shape[0]
+    gap = collision.finger_clearances(
+        jnp.concatenate([new.p0, old.p0]), jnp.concatenate([new.p1, old.p1]),
+        jnp.concatenate([new.radius, old.radius]), early, late + k)
+    applies = problem.placed_before[new.finger_of[early], new.finger_of[late]]
+    return jnp.any(applies & (gap < problem.margin))
 
 
 def cost_terms(problem, t: jnp.ndarray) -> jnp.ndarray:
@@ -308,6 +329,8 @@ def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     )
     if problem.check_holds:
         extra |= jnp.where(_holds_fail(problem, contacts), REASON_BIT["gait_hold"], 0)
+        q_new = ev.q_full.reshape(problem.q_rest.shape)
+        extra |= jnp.where(gait_clash(problem, q_new), REASON_BIT["gait_clash"], 0)
     bits = ev.reasons | extra.astype(jnp.int32)
     feasible = bits == 0
     score = ev.fitness

@@ -32,12 +32,16 @@ follows the task (`fitness.reach`) and the candidate that goes furthest comes fi
 
 When no regrasp is feasible at the limit (a finger at its limit may leave no room for the
 one that replaces it), the planner goes back a few tracked steps and tries there.
+
+Progress (limits, regrasps, retreats, elapsed time) goes to the ``jaxgrasp.gaiting`` logger
+at level INFO; `jaxgrasp plan` prints it on stderr.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import logging
 import time
 from functools import partial
 from typing import NamedTuple
@@ -60,6 +64,8 @@ from jaxgrasp.plan import (
     format_amplitude,
     make_summary,
 )
+
+_log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -558,6 +564,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     if not bool(ev0.feasible):
         failure = "no feasible initial grasp: " + ", ".join(fitness.reason_names(int(ev0.reasons)))
         return _finish(hand, problem, task, builder, limits, regrasps, start, failure)
+    _log.info("%6.0f s  initial grasp, fitness %.4f", time.perf_counter() - start,
+              float(ev0.fitness))
     grasp = _Grasp(np.asarray(problem.fingers), np.asarray(ev0.contacts_object),
                    np.asarray(ev0.normals_object), np.asarray(ev0.q))
     q_full = np.asarray(ev0.q_full).reshape(problem.q_rest.shape)
@@ -586,6 +594,9 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
             continue
         at_limit = jax.tree.map(lambda x, k=bad: x[k], evs)
         limits.append(_limit_of(hand, problem, at_limit, grasp.fingers, amps[index]))
+        _log.info("%6.0f s  limit at %s: %s, joint %s (%s)", time.perf_counter() - start,
+                  format_amplitude(amps[index], task.unit), limits[-1].finger,
+                  limits[-1].joint, limits[-1].reason)
         in_place = in_place + 1 if stuck_at == index else 0
         if in_place > config.max_in_place:
             failure = f"the new grasp cannot continue at {format_amplitude(amplitude, task.unit)}"
@@ -606,6 +617,9 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
                 del tracked[len(tracked) - config.retreat_steps :]
                 back = tracked[-1]
                 del builder.steps[back.n_steps :]
+                _log.info("%6.0f s  no regrasp at %s (%s); back to %s",
+                          time.perf_counter() - start, format_amplitude(amplitude, task.unit),
+                          found, format_amplitude(back.amplitude, task.unit))
                 index, pos, quat, amplitude, q_full = back[:5]
                 grasp.q = back.grasp_q
         if isinstance(found, str):  # the plan ends where tracking went furthest
@@ -614,6 +628,9 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
             break
         grasp, free, q_full, moves = found
         regrasps, stuck_at, tracked = regrasps + 1, index, []
+        _log.info("%6.0f s  regrasp %d at %s: %d gait steps, free finger %s",
+                  time.perf_counter() - start, regrasps, format_amplitude(amplitude, task.unit),
+                  len(moves), hand.finger_names[free])
         for mv in moves:
             builder.add(mv[0], amplitude, pos, quat, *mv[1:])
         # The free finger is held where the gait left it (home, or its lift-off waypoint).
@@ -621,6 +638,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
                                   fingers=jnp.asarray(grasp.fingers),
                                   q_rest=problem.q_rest.at[free].set(
                                       jnp.asarray(q_full[free], problem.q_rest.dtype)))
+    _log.info("%6.0f s  %s", time.perf_counter() - start,
+              failure or f"done: {format_amplitude(amplitude, task.unit)}")
     return _finish(hand, problem, task, builder, limits, regrasps, start, failure)
 
 
@@ -690,7 +709,21 @@ def regrasp_problems(problem, options: RegraspOptions, q_full, points, normals) 
             kept=jnp.asarray(options.kept[o]), kept_points=as_array(points[fingers]),
             kept_normals=as_array(normals[fingers]), leaving_point=as_array(points[left]),
             leaving_normal=as_array(normals[left]), holds=jnp.asarray(options.holds[o]),
-            holds_active=jnp.asarray(options.holds_active[o])))
+            holds_active=jnp.asarray(options.holds_active[o]),
+            placed_before=jnp.asarray(placed_before(options.movers[o], q_full.shape[0]))))
+    return out
+
+
+def placed_before(movers, n_fingers: int) -> np.ndarray:
+    """`GraspProblem.placed_before` of a move order (M,), unused moves -1. Shape (F, F).
+
+    Each finger placed is at its new posture while the fingers placed after it are still at
+    their current ones; the last mover (the leaving finger) is never placed.
+    """
+    order = [int(m) for m in movers if m >= 0][:-1]
+    out = np.zeros((n_fingers, n_fingers), bool)
+    for i, finger in enumerate(order):
+        out[finger, order[i + 1:]] = True
     return out
 
 

@@ -58,6 +58,10 @@ class GraspProblem:
         relocated, as rows of the pool (P1, P2, P3 decoded, `kept_points` 0–2, the leaving
         contact); `holds_active` (Shape (2,) bool) says which are used. Checked (force
         closure and forces) only when `check_holds`.
+      placed_before: Shape (F, F) bool, [a, b]: during the regrasp gait finger a stands at
+        its new posture while finger b is still at its `q_rest` one (the free finger before
+        the fingers relocated after it); those links are checked apart (`fitness.gait_clash`)
+        only when `check_holds`.
       ahead_pos, ahead_quat: Shape (H, 3), (H, 4), the object's next poses along a task (hand
         frame; H = 0: none). With H > 0 every grasp is followed through them (`fitness.reach`)
         and scores ``reach_weight · (1 − reach / H)`` more: the planner's lookahead criterion.
@@ -96,6 +100,7 @@ class GraspProblem:
     leaving_normal: jnp.ndarray
     holds: jnp.ndarray
     holds_active: jnp.ndarray
+    placed_before: jnp.ndarray
     ahead_pos: jnp.ndarray
     ahead_quat: jnp.ndarray
     reach_weight: jnp.ndarray
@@ -294,6 +299,7 @@ def make_problem(
         leaving_normal=as_array([0.0, 0.0, 1.0]),
         holds=jnp.zeros((2, 3), jnp.int32),
         holds_active=jnp.zeros(2, bool),
+        placed_before=jnp.zeros((hand.kin.n_fingers,) * 2, bool),
         ahead_pos=as_array(np.zeros((0, 3))),
         ahead_quat=as_array(np.zeros((0, 4))),
         reach_weight=as_array(0.0),

@@ -185,6 +185,62 @@ def test_kept_roles_and_gait_holds(cylinder_problem):
     assert bool(ok) and np.allclose(np.linalg.norm(np.asarray(f), axis=1), 0.207, rtol=0.05)
 
 
+def test_placed_before_follows_the_move_order():
+    """The free finger is new while every relocated finger is old; the first relocated finger
+    is new while the second is old; the leaving finger (last) is never placed."""
+    order = np.array([3, 0, 2, 1])  # free 3, thumb then finger 2 relocated, finger 1 leaves
+    m = gaiting.placed_before(order, 4)
+    assert {tuple(x) for x in np.argwhere(m)} == {(3, 0), (3, 2), (0, 2)}
+    assert not gaiting.placed_before(np.array([3, 1, -1, -1]), 4).any()  # substitution
+
+
+def test_gait_clash_against_sampled_capsule_distances(lms, cylinder_problem):
+    """`gait_clash` (finger a at its new posture, finger b at its old one) agrees with a
+    brute-force distance between densely sampled points of the two fingers' capsules."""
+    import jax.numpy as jnp
+
+    from jaxgrasp import fitness, hand
+
+    p, a, b = cylinder_problem, 1, 2  # neighbouring fingers
+    lo, hi = np.asarray(lms.kin.q_lo), np.asarray(lms.kin.q_hi)
+    rng = np.random.default_rng(0)
+    n = 96
+    q_old = lo + rng.uniform(size=(n, *lo.shape)) * (hi - lo)
+    q_new = lo + rng.uniform(size=(n, *lo.shape)) * (hi - lo)
+    dtype = p.q_rest.dtype
+    pb = np.zeros((4, 4), bool)
+    pb[a, b] = True
+
+    @jax.jit
+    @jax.vmap
+    def clash(old, new):
+        return fitness.gait_clash(p.replace(q_rest=old, placed_before=jnp.asarray(pb)), new)
+
+    got = np.asarray(clash(jnp.asarray(q_old, dtype), jnp.asarray(q_new, dtype)))
+    none = p.replace(q_rest=jnp.asarray(q_old[0], dtype))  # placed_before all False
+    assert not bool(jax.jit(fitness.gait_clash)(none, jnp.asarray(q_new[0], dtype)))
+
+    s = np.linspace(0, 1, 60)[:, None]
+
+    def points(caps, finger):
+        out = []
+        for k in np.flatnonzero(np.asarray(caps.finger_of) == finger):
+            p0, p1 = np.asarray(caps.p0[k]), np.asarray(caps.p1[k])
+            out.append((p0 + s * (p1 - p0), float(caps.radius[k])))
+        return out
+
+    margin, checked = float(p.margin), 0
+    for i in range(n):
+        new = points(hand.link_capsules(lms.kin, jnp.asarray(q_new[i].reshape(-1))), a)
+        old = points(hand.link_capsules(lms.kin, jnp.asarray(q_old[i].reshape(-1))), b)
+        gap = min(np.min(np.linalg.norm(x[:, None] - y[None], axis=-1)) - rx - ry
+                  for x, rx in new for y, ry in old)
+        if abs(gap - margin) > 5e-4:  # sampling overestimates distances by < 0.5 mm here
+            assert got[i] == (gap < margin), (i, gap)
+            checked += 1
+    assert checked > 0.8 * n and 0 < got.sum() < n, (checked, got.sum())
+
+
 def test_gait_moves_expand_to_lift_vias_and_place():
     """A relocation's six waypoints become lift, one move per distinct via and approach
     posture, and place; the leaving finger's become lift and move (no place)."""
