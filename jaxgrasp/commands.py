@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -177,6 +178,8 @@ def plan(args) -> int:
         step = args.step if args.step is not None else 1e-3
         task = gaiting.translation_task(args.direction, args.distance, step)
     config = gaiting.PlannerConfig(lookahead=args.lookahead)
+    logging.basicConfig(format="plan %(message)s", stream=sys.stderr)
+    logging.getLogger(gaiting.__name__).setLevel(logging.INFO)
     result = gaiting.plan(h, problem, task, jax.random.key(args.seed), config)
     out = Path(args.out)
     result.save(out / "plan.json")
