@@ -354,9 +354,12 @@ def _draw_until_full(round_keys, draw, items, item_fitness, retry_draw=None):
         return (filled < slots) & (rounds < max_rounds)
 
     zero = jnp.zeros((), jnp.int32)
-    first = one_round(draw, (zero, zero, items, item_fitness))
+    start = (zero, zero, items, item_fitness)
+    if retry_draw is not None:  # the first round is its own copy of the fitness program
+        start = one_round(draw, start)
+    # With no retry_draw the loop makes the first round too (filled = 0 < slots): one copy.
     rounds, filled, items, item_fitness = jax.lax.while_loop(
-        unfinished, partial(one_round, retry_draw or draw), first
+        unfinished, partial(one_round, retry_draw or draw), start
     )
     return items, item_fitness, filled, rounds
 
