@@ -238,7 +238,8 @@ def _dual_active_set(table, tol, iterations, dtype):
         r = jnp.where(independent, r, 0.0)
         z = a_p - jnp.dot(st.rows.T, r, precision=HIGHEST)
         curvature = jnp.dot(z, a_p)
-        primal = curvature > 64 * eps * jnp.dot(a_p, a_p)
+        # Three independent active rows span R^3: z is zero but for rounding.
+        primal = ~jnp.all(st.active) & (curvature > 64 * eps * jnp.dot(a_p, a_p))
         gap = b_p - jnp.dot(a_p, st.s)
         t_primal = jnp.where(primal, gap / jnp.where(primal, curvature, 1.0), jnp.inf)
         blocking = st.active & (r > 64 * eps)
