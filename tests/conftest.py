@@ -15,12 +15,12 @@ import pytest  # noqa: E402
 
 #: xdist groups (``--dist loadgroup``): a module's tests run in one worker (module fixtures are
 #: built once); modules named here share a worker with the others of their group, because they
-#: reuse each other's compiled programs (`test_determinism.test_synthesize` compiles the GA that
-#: `test_paper`'s runs use).
-GROUPS = {"test_determinism": "paper_ga", "test_paper": "paper_ga"}
+#: reuse each other's compiled programs (the plans of both modules run the GA batch, tracking
+#: scan and gait search of `small_planner`).
+GROUPS = {"test_determinism": "planner", "test_planner": "planner"}
 #: Groups scheduled first, longest first (minutes of compile and GA runs on 2 cores), so that
 #: no long group starts last.
-LONG_FIRST = ["paper_ga", "test_planner", "test_notebooks", "test_memetic", "test_forces",
+LONG_FIRST = ["test_paper", "planner", "test_notebooks", "test_memetic", "test_forces",
               "test_properties"]
 
 
@@ -63,3 +63,15 @@ def cylinder_problem(lms, cylinder):
     from jaxgrasp.problem import make_problem
 
     return make_problem(lms, cylinder, key=jax.random.key(0), bounds_samples=2048)
+
+
+@pytest.fixture(scope="session")
+def small_planner():
+    """The planner of the plan tests: a tiny GA (one run per regrasp option, 4 generations of
+    8), no lookahead, one regrasp at most; one compiled GA batch for every plan of a worker."""
+    from jaxgrasp import gaiting
+    from jaxgrasp.ga import GAConfig
+
+    tiny = GAConfig(pop_size=8, n_parents=4, n_elite=2, max_generations=4, stable_generations=0)
+    return gaiting.PlannerConfig(regrasp_runs=1, candidates=4, max_regrasps=1, lookahead=False,
+                                 ga=tiny)

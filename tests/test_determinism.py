@@ -1,11 +1,11 @@
 """Determinism: the same key gives bit-identical results; saved results record versions.
 
-`evaluate` (and the key-driven bounds of `make_problem`), `synthesize`, `synthesize_many` and
-`plan` each run twice with one key on the session's cylinder problem. A GA compile costs
-0.5–1 min on the 2-core CI machine, so each GA program here is also used elsewhere:
-`synthesize` runs the paper's GA, the program of `test_paper`'s 80 runs (A1 = 1 here: about 55
-generations a run); `synthesize_many` runs a tiny GA on `gaiting.N_ASSIGNMENTS` problems in the
-planner's batch, the one the plans here (same GA) run for their initial grasp. The GA tests are
+`evaluate` (and the key-driven bounds of `make_problem`), `synthesize_many` and `plan` each run
+twice with one key on the session's cylinder problem (`synthesize`: `test_paper`, whose
+worker compiles the paper's GA). A GA compile costs 1–3 min on the 2-core CI machine, so each
+GA program here is also used elsewhere: `synthesize_many` runs the tiny GA of `small_planner`
+on `gaiting.N_ASSIGNMENTS` problems in the planner's batch, the one every plan of this worker
+(here and in `test_planner`) runs for its initial grasp and its regrasps. The GA tests are
 `slow`.
 """
 
@@ -21,14 +21,9 @@ import pytest
 import jaxgrasp
 from jaxgrasp import chromosome as chrom
 from jaxgrasp import fitness, gaiting, records, sweep, synthesis
-from jaxgrasp.ga import GAConfig, run_keys
+from jaxgrasp.ga import run_keys
 from jaxgrasp.plan import Plan
 from jaxgrasp.problem import make_problem
-
-FORCES_ONLY = (1.0, 0.0, 0.0)  # A1 = 1: the paper's GA stops after about 55 generations
-GA = GAConfig(pop_size=8, n_parents=4, n_elite=2, max_generations=4, stable_generations=0)
-PLANNER = gaiting.PlannerConfig(regrasp_runs=1, candidates=4, max_regrasps=0, lookahead=False,
-                                 ga=GA)  # no lookahead: the GA batch of test_synthesize_many
 
 
 def _assert_identical(a, b):
@@ -58,17 +53,7 @@ def test_evaluate_and_bounds(lms, cylinder, cylinder_problem):
 
 
 @pytest.mark.slow
-def test_synthesize(cylinder_problem):
-    problem = cylinder_problem.replace(weights=jnp.asarray(FORCES_ONLY,
-                                                           cylinder_problem.weights.dtype))
-    first, again = (synthesis.synthesize(problem, jax.random.key(1)) for _ in range(2))
-    _assert_identical(first, again)
-    other = synthesis.synthesize(problem, jax.random.key(2))
-    assert not np.array_equal(np.asarray(other.population), np.asarray(first.population))
-
-
-@pytest.mark.slow
-def test_synthesize_many(cylinder_problem):
+def test_synthesize_many(cylinder_problem, small_planner):
     """Batched problems (here: μ per run) as the planner batches them (`check_holds`)."""
     obj = cylinder_problem.obj
     problems = synthesis.stack_problems([
@@ -76,16 +61,16 @@ def test_synthesize_many(cylinder_problem):
                                  check_holds=True)
         for m in np.linspace(0.3, 0.6, gaiting.N_ASSIGNMENTS)])
     keys = run_keys(jax.random.key(3), gaiting.N_ASSIGNMENTS)
-    first, again = (synthesis.synthesize_many(problems, keys, GA, batched_problem=True)
-                    for _ in range(2))
+    first, again = (synthesis.synthesize_many(problems, keys, small_planner.ga,
+                                              batched_problem=True) for _ in range(2))
     _assert_identical(first, again)
 
 
 @pytest.fixture(scope="module")
-def plans(lms, cylinder_problem):
+def plans(lms, cylinder_problem, small_planner):
     task = gaiting.rotation_task([0, 0, 1], np.radians(12), np.asarray(cylinder_problem.obj.pos),
                                  np.radians(2))
-    return [gaiting.plan(lms, cylinder_problem, task, jax.random.key(4), PLANNER)
+    return [gaiting.plan(lms, cylinder_problem, task, jax.random.key(4), small_planner)
             for _ in range(2)]
 
 

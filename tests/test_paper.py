@@ -7,13 +7,15 @@ stopped by its stability test after 46–380 generations) with the key of its ru
 batched calls (`run_keys(key(1), R)`). One run at a time costs a run only its own generations:
 a batched call computes all its runs until the slowest stops, 2.3x the generations of the
 cylinder's runs (32 x 333 + 32 x 169 against 7,083 in all; the CPU's rows per second are the
-same). The cylinder's compile is the one `test_determinism.test_synthesize` made (same problem
-structure, same config); the parallelepiped compiles its own. Runs are module fixtures.
+same). The cylinder's runs share one compile (same problem structure, same config), which
+`test_synthesize_is_deterministic` also uses; the parallelepiped compiles its own. Runs are
+module fixtures.
 """
 
 import dataclasses
 from functools import partial
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -99,6 +101,17 @@ def test_c_library_fitness_within_1_percent_by_generation_50(cylinder_runs):
     run = cylinder_runs["c"]
     within = pr.generations_to_within(run.history, run.evaluation.fitness)
     assert np.median(within) <= pr.WITHIN_GENERATION, within.tolist()
+
+
+@pytest.mark.slow
+def test_synthesize_is_deterministic(cylinder_problem, cylinder_runs):
+    """The same key gives a bit-identical synthesis (run 0 of part a, again); another key (run
+    1) another population."""
+    key = ga.run_keys(jax.random.key(1), pr.SEEDS["a"] + pr.SEEDS["b"])[0]
+    again = synthesis.synthesize(pr.with_weights(cylinder_problem, pr.WEIGHTS["a"]), key)
+    first = jax.tree.map(lambda x: x[0], cylinder_runs["a"])
+    chex.assert_trees_all_equal(jax.device_get(again), first)
+    assert not np.array_equal(first.population, cylinder_runs["a"].population[1])
 
 
 @pytest.mark.slow

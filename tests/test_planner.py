@@ -1,6 +1,7 @@
 """The regrasp planner, checked independently: MuJoCo C kinematics, joint limits, qhull.
 
-One short rotation plan is made once per session (the compile dominates); every step's hand
+One short rotation plan is made once per session (the compile dominates: its GA batch,
+tracking scan and gait search are `test_determinism`'s, same worker); every step's hand
 posture is replayed through `mujoco.mj_kinematics` and compared with the contacts carried by
 the object pose, its joints are checked against the MJCF ranges, and every holding grasp is
 re-checked for force closure with the qhull Ferrari–Canny reference.
@@ -13,16 +14,11 @@ import pytest
 from reference_grasp import exact_closure_margins, ferrari_canny_l1
 
 from jaxgrasp import gaiting
-from jaxgrasp.ga import GAConfig
 from jaxgrasp.geometry import quat_to_mat
 from jaxgrasp.plan import Plan
 
 CONTACT_TOL = 5e-4  # m, the issue's 0.5 mm
 
-
-#: One regrasp at most, short GA runs: the tests check the plan's steps, not its reach.
-CONFIG = gaiting.PlannerConfig(regrasp_runs=1, candidates=8, max_regrasps=1,
-                               ga=GAConfig.paper().replace(max_generations=60))
 
 
 def _rotation(problem, degrees):
@@ -31,12 +27,14 @@ def _rotation(problem, degrees):
 
 
 @pytest.fixture(scope="module")
-def rotation_plan(lms, cylinder_problem):
+def rotation_plan(lms, cylinder_problem, small_planner):
+    """A 40° rotation with `small_planner` (the tests check the plan's steps, not its reach)."""
     return gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 40), jax.random.key(0),
-                        CONFIG)
+                        small_planner)
 
 
-def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, monkeypatch):
+def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, small_planner,
+                                                        monkeypatch):
     """With every regrasp failing, the planner tries at the limit, then `max_retreats` times
     `retreat_steps` steps earlier, and the plan ends at the furthest tracked pose."""
     tried = []
@@ -47,15 +45,16 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, m
 
     monkeypatch.setattr(gaiting, "_regrasp", no_regrasp)
     task = _rotation(cylinder_problem, 120)
-    plan = gaiting.plan(lms, cylinder_problem, task, jax.random.key(0), CONFIG)
+    plan = gaiting.plan(lms, cylinder_problem, task, jax.random.key(0), small_planner)
     s = plan.summary
     assert len(s.limits) == 1 and "none (test)" in s.failure, s.failure
-    assert len(tried) == CONFIG.max_retreats + 1
+    assert len(tried) == small_planner.max_retreats + 1
     amps, _, quats = gaiting.task_poses(task, cylinder_problem.obj.pos, cylinder_problem.obj.quat)
     angles = [np.degrees(amps[np.argmin(np.abs(quats - q).sum(axis=1))]) for q in tried]
     limit = np.degrees(s.limits[0].amplitude)
     np.testing.assert_allclose(np.diff([limit - 2] + angles),
-                               [0] + [-2 * CONFIG.retreat_steps] * CONFIG.max_retreats, atol=1e-3)
+                               [0] + [-2 * small_planner.retreat_steps] * len(angles[1:]),
+                               atol=1e-3)
     assert plan.steps[-1].kind == "track"
     assert np.degrees(plan.steps[-1].amplitude) == pytest.approx(angles[0], abs=1e-3)
     assert np.degrees(s.amplitude_reached) == pytest.approx(angles[0], abs=1e-3)
@@ -99,7 +98,8 @@ def test_joint_limits(lms, rotation_plan):
         assert np.all(qpos >= lo - 1e-6) and np.all(qpos <= hi + 1e-6), step.kind
 
 
-def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan):
+def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan,
+                                                   small_planner):
     """Every step with three or more contacts holds: its Ferrari–Canny ε (qhull) is positive,
     or 0 (the origin on the pyramids' hull) with the exact cones' margin positive."""
     shape = cylinder_problem.obj.shape
@@ -113,7 +113,7 @@ def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotati
         rot = np.asarray(quat_to_mat(step.object_quat))
         points = np.stack([step.object_pos + rot @ step.contacts[f] for f in holders])
         normals = np.stack([-(rot @ np.asarray(shape.normal(step.contacts[f]))) for f in holders])
-        assert step.margin >= CONFIG.min_closure_margin - 1e-6, step.kind
+        assert step.margin >= small_planner.min_closure_margin - 1e-6, step.kind
         # The pyramids are inscribed in the cones: qhull must never find the origin outside
         # their hull. With lateral contacts (horizontal normals through the axis) it lies
         # exactly on the hull's boundary (ε = ±1e-17, also at 64 facets), which proves
@@ -221,18 +221,16 @@ def test_gait_clash_against_sampled_capsule_distances(lms, cylinder_problem):
     assert not bool(jax.jit(fitness.gait_clash)(none, jnp.asarray(q_new[0], dtype)))
 
     s = np.linspace(0, 1, 60)[:, None]
+    capsules = jax.jit(jax.vmap(lambda q: hand.link_capsules(lms.kin, q.reshape(-1))))
+    caps_new, caps_old = (jax.device_get(capsules(jnp.asarray(q))) for q in (q_new, q_old))
 
-    def points(caps, finger):
-        out = []
-        for k in np.flatnonzero(np.asarray(caps.finger_of) == finger):
-            p0, p1 = np.asarray(caps.p0[k]), np.asarray(caps.p1[k])
-            out.append((p0 + s * (p1 - p0), float(caps.radius[k])))
-        return out
+    def points(caps, i, finger):
+        return [(caps.p0[i, k] + s * (caps.p1[i, k] - caps.p0[i, k]), float(caps.radius[i, k]))
+                for k in np.flatnonzero(caps.finger_of[i] == finger)]
 
     margin, checked = float(p.margin), 0
     for i in range(n):
-        new = points(hand.link_capsules(lms.kin, jnp.asarray(q_new[i].reshape(-1))), a)
-        old = points(hand.link_capsules(lms.kin, jnp.asarray(q_old[i].reshape(-1))), b)
+        new, old = points(caps_new, i, a), points(caps_old, i, b)
         gap = min(np.min(np.linalg.norm(x[:, None] - y[None], axis=-1)) - rx - ry
                   for x, rx in new for y, ry in old)
         if abs(gap - margin) > 5e-4:  # sampling overestimates distances by < 0.5 mm here
