@@ -1,12 +1,12 @@
 """Determinism: the same key gives bit-identical results; saved results record versions.
 
 `evaluate` (and the key-driven bounds of `make_problem`), `synthesize_many` and `plan` each run
-twice with one key on the session's cylinder problem (`synthesize`: `test_paper`, whose
-worker compiles the paper's GA). A GA compile costs 1–3 min on the 2-core CI machine, so each
-GA program here is also used elsewhere: `synthesize_many` runs the tiny GA of `small_planner`
-on `gaiting.N_ASSIGNMENTS` problems in the planner's batch, the one every plan of this worker
-(here and in `test_planner`) runs for its initial grasp and its regrasps. The GA tests are
-`slow`.
+twice with one key on the session's cylinder problem (the single run's GA, `init_state` then
+`advance`, which `synthesize` composes: `test_paper`, on its own runs). A GA compile costs 1–3
+min on the 2-core CI machine, so each GA program here is also used elsewhere:
+`synthesize_many` runs the tiny GA of `small_planner` on `gaiting.N_ASSIGNMENTS` problems in
+the planner's batch, the one every plan of this worker (here and in `test_planner`) runs for
+its initial grasp and its regrasps. The GA tests are `slow`.
 """
 
 import dataclasses

@@ -2,14 +2,13 @@
 are `benchmarks/paper_results.py`, whose criteria, seeds and keys these tests use.
 
 Cylinder Ø 30 mm, 20 g, μ = 1/3, vertical at the grasp centre, end caps forbidden (the
-`cylinder_problem` fixture). Every run is one `synthesize` call of the paper's GA (G_max 1000,
+`cylinder_problem` fixture). Every run is one `paper_synthesis` of the paper's GA (G_max 1000,
 stopped by its stability test after 46–380 generations) with the key of its run in the script's
 batched calls (`run_keys(key(1), R)`). One run at a time costs a run only its own generations:
 a batched call computes all its runs until the slowest stops, 2.3x the generations of the
 cylinder's runs (32 x 333 + 32 x 169 against 7,083 in all; the CPU's rows per second are the
-same). The cylinder's runs share one compile (same problem structure, same config), which
-`test_synthesize_is_deterministic` also uses; the parallelepiped compiles its own. Runs are
-module fixtures.
+same). The cylinder's runs share one compile (same problem structure, same config); the
+parallelepiped compiles its own. Runs are module fixtures.
 """
 
 import dataclasses
@@ -26,12 +25,27 @@ from jaxgrasp import ga, synthesis
 from jaxgrasp.fitness import Evaluation
 from jaxgrasp.hand import finger_tip_jacobian, manipulability
 
+#: The runs here are run-time bound: compiled with LLVM's optimisation (the suite's other
+#: programs compile at -O0, conftest), a paper-GA generation runs about 15x faster on this CPU
+#: for a 1.7x longer compile. The paper's GA as `jaxgrasp synth` drives it: `init_state`,
+#: `advance` to the end, `finish`.
+_OPTIMISED = {"xla_backend_optimization_level": 2}
+_init = jax.jit(synthesis.init_state, static_argnames="config", compiler_options=_OPTIMISED)
+_advance = jax.jit(synthesis.advance, static_argnames=("config", "n_generations"),
+                   compiler_options=_OPTIMISED)
+
+
+def paper_synthesis(problem, key) -> synthesis.Synthesis:
+    """The paper's GA on `problem` (one run), as `synthesize` computes it."""
+    config = ga.GAConfig.paper()
+    return synthesis.finish(problem, _advance(problem, _init(problem, key, config), config, None))
+
 
 def one_by_one(problem, weights_per_run, key=1):
-    """Run r: ``synthesize(problem with weights_per_run[r], fold_in(key(key), r))`` (as run r of
-    `pr.run_seeds`). Returns the runs' `Synthesis` stacked (R, ...), on the host."""
+    """Run r: `paper_synthesis` of problem with weights_per_run[r], key fold_in(key(key), r)
+    (as run r of `pr.run_seeds`). Returns the runs' `Synthesis` stacked (R, ...), host."""
     keys = ga.run_keys(jax.random.key(key), len(weights_per_run))
-    runs = [synthesis.synthesize(pr.with_weights(problem, w), k)
+    runs = [paper_synthesis(pr.with_weights(problem, w), k)
             for w, k in zip(weights_per_run, keys, strict=True)]
     return jax.tree.map(lambda *leaves: np.stack(leaves), *jax.device_get(runs))
 
@@ -104,11 +118,11 @@ def test_c_library_fitness_within_1_percent_by_generation_50(cylinder_runs):
 
 
 @pytest.mark.slow
-def test_synthesize_is_deterministic(cylinder_problem, cylinder_runs):
+def test_paper_synthesis_is_deterministic(cylinder_problem, cylinder_runs):
     """The same key gives a bit-identical synthesis (run 0 of part a, again); another key (run
     1) another population."""
     key = ga.run_keys(jax.random.key(1), pr.SEEDS["a"] + pr.SEEDS["b"])[0]
-    again = synthesis.synthesize(pr.with_weights(cylinder_problem, pr.WEIGHTS["a"]), key)
+    again = paper_synthesis(pr.with_weights(cylinder_problem, pr.WEIGHTS["a"]), key)
     first = jax.tree.map(lambda x: x[0], cylinder_runs["a"])
     chex.assert_trees_all_equal(jax.device_get(again), first)
     assert not np.array_equal(first.population, cylinder_runs["a"].population[1])
