@@ -2,7 +2,9 @@
 
 import os
 
-# Quicker XLA CPU compiles (LLVM -O0: about 4x faster, same run time); set before jax starts.
+# Quicker XLA CPU compiles (LLVM -O0: the evaluator compiles 1.8x faster but runs 3-4x slower,
+# a paper-GA generation 15x slower; `test_paper`'s run-bound programs opt out); set before jax
+# starts.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 # No persistent compilation cache in the tests (the CLI, run in-process, would turn one on in
 # ~/.cache for the rest of the worker): twice a worker that had run the CLI tests computed one
