@@ -1,11 +1,13 @@
 """The regrasp planner, checked independently: MuJoCo C kinematics, joint limits, qhull.
 
-One short rotation plan is made once per session (the compile dominates: its GA batch,
-tracking scan and gait search are `test_determinism`'s, same worker); every step's hand
+One rotation plan with a regrasp is made once per session (the compiles dominate; its GA batch
+and tracking scan are `test_determinism`'s, in the same worker); every step's hand
 posture is replayed through `mujoco.mj_kinematics` and compared with the contacts carried by
 the object pose, its joints are checked against the MJCF ranges, and every holding grasp is
 re-checked for force closure with the qhull Ferrari–Canny reference.
 """
+
+import itertools
 
 import jax
 import mujoco
@@ -28,8 +30,9 @@ def _rotation(problem, degrees):
 
 @pytest.fixture(scope="module")
 def rotation_plan(lms, cylinder_problem, small_planner):
-    """A 40° rotation with `small_planner` (the tests check the plan's steps, not its reach)."""
-    return gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 40), jax.random.key(0),
+    """A 90° rotation with `small_planner`: a limit, one regrasp and its gait (the tests check
+    the plan's steps, not its reach)."""
+    return gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 90), jax.random.key(0),
                         small_planner)
 
 
@@ -72,10 +75,15 @@ def _tip_centres(hand, q16):
 
 
 def test_plan_progresses(rotation_plan):
+    """The plan tracks to a limit, regrasps once with a gait, and tracks on."""
     s = rotation_plan.summary
     assert len(rotation_plan.steps) > 1, s.failure
     assert s.amplitude_reached > 0
     assert rotation_plan.steps[0].kind == "track"
+    assert s.regrasps == 1 and len(s.limits) >= 1, s.failure
+    kinds = [step.kind for step in rotation_plan.steps]
+    assert {"place", "lift", "move"} <= set(kinds), kinds
+    assert kinds[-1] == "track"
 
 
 def test_every_contact_matches_mujoco_kinematics(lms, rotation_plan):
@@ -100,19 +108,20 @@ def test_joint_limits(lms, rotation_plan):
 
 def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan,
                                                    small_planner):
-    """Every step with three or more contacts holds: its Ferrari–Canny ε (qhull) is positive,
-    or 0 (the origin on the pyramids' hull) with the exact cones' margin positive."""
+    """Every step with three or more contacts holds: the Ferrari–Canny ε (qhull) of all its
+    contacts is positive, or 0 (the origin on the pyramids' hull) with the exact cones' margin
+    of one of its three-contact grasps positive. A place step has four contacts."""
     shape = cylinder_problem.obj.shape
     mu = float(cylinder_problem.obj.mu)
+    checked = set()
     for step in rotation_plan.steps:
         if not step.force_closure:
             continue
         touching = [f for f, p in step.contacts.items() if p is not None]
-        holders = [f for f, v in step.forces_hand.items() if v is not None][:3]
         assert len(touching) >= 3
         rot = np.asarray(quat_to_mat(step.object_quat))
-        points = np.stack([step.object_pos + rot @ step.contacts[f] for f in holders])
-        normals = np.stack([-(rot @ np.asarray(shape.normal(step.contacts[f]))) for f in holders])
+        points = np.stack([step.object_pos + rot @ step.contacts[f] for f in touching])
+        normals = np.stack([-(rot @ np.asarray(shape.normal(step.contacts[f]))) for f in touching])
         assert step.margin >= small_planner.min_closure_margin - 1e-6, step.kind
         # The pyramids are inscribed in the cones: qhull must never find the origin outside
         # their hull. With lateral contacts (horizontal normals through the axis) it lies
@@ -120,8 +129,12 @@ def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotati
         # nothing either way, so the exact cones (clarabel SOCP) must then hold it strictly.
         eps = ferrari_canny_l1(points, normals, mu, points.mean(axis=0), facets=32,
                                torque_scale=0.015)
-        exact = exact_closure_margins(points[None], normals[None], np.array([mu]), 0.015)[0]
-        assert eps > -1e-9 and (eps > 1e-9 or exact > 0), (step.kind, eps, exact)
+        triples = np.array(list(itertools.combinations(range(len(touching)), 3)))
+        exact = exact_closure_margins(points[triples], normals[triples],
+                                      np.full(len(triples), mu), 0.015).max()
+        assert eps > -1e-9 and (eps > 1e-9 or exact > 0), (step.kind, touching, eps, exact)
+        checked.add(len(touching))
+    assert checked == {3, 4}, checked  # gait steps with four contacts are checked too
 
 
 def test_json_round_trip(rotation_plan, tmp_path):
