@@ -1,12 +1,12 @@
 """Determinism: the same key gives bit-identical results; saved results record versions.
 
-`evaluate` (and the key-driven bounds of `make_problem`), `synthesize_many` and `plan` each run
-twice with one key on the session's cylinder problem (the single run's GA, `init_state` then
-`advance`, which `synthesize` composes: `test_paper`, on its own runs). A GA compile costs 1–3
-min on the 2-core CI machine, so each GA program here is also used elsewhere:
-`synthesize_many` runs the tiny GA of `small_planner` on `gaiting.N_ASSIGNMENTS` problems in
-the planner's batch, the one every plan of this worker (here and in `test_planner`) runs for
-its initial grasp and its regrasps. The GA tests are `slow`.
+`evaluate` (and the key-driven bounds of `make_problem`), `synthesize`, `synthesize_many` and
+`plan` each run twice with one key on the session's cylinder problem (`test_paper` checks the
+paper GA's `init_state` and `advance` on its own runs). A GA compile costs 1–3 min on the
+2-core CI machine, so the GA programs here are small or shared: `synthesize` runs the tiny GA
+of `small_planner` alone; `synthesize_many` runs it on `gaiting.N_ASSIGNMENTS` problems in the
+planner's batch, the one every plan of this worker (here and in `test_planner`) runs for its
+initial grasp and its regrasps. The GA tests are `slow`.
 """
 
 import dataclasses
@@ -50,6 +50,15 @@ def test_evaluate_and_bounds(lms, cylinder, cylinder_problem):
                          p.nominal_angles, p.angle_spread)
         runs.append((x, fitness.evaluate(p, x)))
     _assert_identical(*runs)
+
+
+@pytest.mark.slow
+def test_synthesize(cylinder_problem, small_planner):
+    first, again = (synthesis.synthesize(cylinder_problem, jax.random.key(1), small_planner.ga)
+                    for _ in range(2))
+    _assert_identical(first, again)
+    other = synthesis.synthesize(cylinder_problem, jax.random.key(2), small_planner.ga)
+    assert not np.array_equal(np.asarray(other.population), np.asarray(first.population))
 
 
 @pytest.mark.slow

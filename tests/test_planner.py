@@ -8,6 +8,7 @@ re-checked for force closure with the qhull Ferrari–Canny reference.
 """
 
 import itertools
+from functools import partial
 
 import jax
 import mujoco
@@ -207,31 +208,31 @@ def test_placed_before_follows_the_move_order():
     assert not gaiting.placed_before(np.array([3, 1, -1, -1]), 4).any()  # substitution
 
 
-def test_gait_clash_against_sampled_capsule_distances(lms, cylinder_problem):
-    """`gait_clash` (finger a at its new posture, finger b at its old one) agrees with a
+@pytest.mark.parametrize("early, late", [(1, 2), (2, 1)])  # both orders of a capsule pair
+def test_gait_clash_against_sampled_capsule_distances(lms, cylinder_problem, early, late):
+    """`gait_clash` (finger `early` at its new posture, `late` at its old one) agrees with a
     brute-force distance between densely sampled points of the two fingers' capsules."""
     import jax.numpy as jnp
 
     from jaxgrasp import fitness, hand
 
-    p, a, b = cylinder_problem, 1, 2  # neighbouring fingers
+    p = cylinder_problem
     lo, hi = np.asarray(lms.kin.q_lo), np.asarray(lms.kin.q_hi)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(early)
     n = 96
     q_old = lo + rng.uniform(size=(n, *lo.shape)) * (hi - lo)
     q_new = lo + rng.uniform(size=(n, *lo.shape)) * (hi - lo)
     dtype = p.q_rest.dtype
     pb = np.zeros((4, 4), bool)
-    pb[a, b] = True
+    pb[early, late] = True
 
     @jax.jit
-    @jax.vmap
-    def clash(old, new):
-        return fitness.gait_clash(p.replace(q_rest=old, placed_before=jnp.asarray(pb)), new)
+    @partial(jax.vmap, in_axes=(0, 0, None))
+    def clash(old, new, placed_before):
+        return fitness.gait_clash(p.replace(q_rest=old, placed_before=placed_before), new)
 
-    got = np.asarray(clash(jnp.asarray(q_old, dtype), jnp.asarray(q_new, dtype)))
-    none = p.replace(q_rest=jnp.asarray(q_old[0], dtype))  # placed_before all False
-    assert not bool(jax.jit(fitness.gait_clash)(none, jnp.asarray(q_new[0], dtype)))
+    got = np.asarray(clash(jnp.asarray(q_old, dtype), jnp.asarray(q_new, dtype), pb))
+    assert not clash(jnp.asarray(q_old, dtype), jnp.asarray(q_new, dtype), np.zeros_like(pb)).any()
 
     s = np.linspace(0, 1, 60)[:, None]
     capsules = jax.jit(jax.vmap(lambda q: hand.link_capsules(lms.kin, q.reshape(-1))))
@@ -243,7 +244,7 @@ def test_gait_clash_against_sampled_capsule_distances(lms, cylinder_problem):
 
     margin, checked = float(p.margin), 0
     for i in range(n):
-        new, old = points(caps_new, i, a), points(caps_old, i, b)
+        new, old = points(caps_new, i, early), points(caps_old, i, late)
         gap = min(np.min(np.linalg.norm(x[:, None] - y[None], axis=-1)) - rx - ry
                   for x, rx in new for y, ry in old)
         if abs(gap - margin) > 5e-4:  # sampling overestimates distances by < 0.5 mm here
