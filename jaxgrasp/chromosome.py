@@ -108,13 +108,13 @@ def decode(shape, chromosome: jnp.ndarray) -> Contacts:
     return Contacts(points=points, normals=normals, hit=hit)
 
 
-def frame_angles(rot: np.ndarray) -> np.ndarray:
+def frame_angles(rot) -> jnp.ndarray:
     """(φ1, φ2, φ3) of a rotation matrix R = Rz(φ3)·Ry(φ2)·Rx(φ1). Shape: (3,)."""
-    rot = np.asarray(rot, float)
-    return np.array([
-        np.arctan2(rot[2, 1], rot[2, 2]),
-        -np.arcsin(np.clip(rot[2, 0], -1.0, 1.0)),
-        np.arctan2(rot[1, 0], rot[0, 0]),
+    rot = jnp.asarray(rot)
+    return jnp.stack([
+        jnp.arctan2(rot[2, 1], rot[2, 2]),
+        -jnp.arcsin(jnp.clip(rot[2, 0], -1.0, 1.0)),
+        jnp.arctan2(rot[1, 0], rot[0, 0]),
     ])
 
 

@@ -64,6 +64,7 @@ from jaxgrasp.plan import (
     format_amplitude,
     make_summary,
 )
+from jaxgrasp.problem import at_pose
 
 _log = logging.getLogger(__name__)
 
@@ -143,10 +144,6 @@ def task_poses(task: Task, pos0, quat0) -> tuple[np.ndarray, np.ndarray, np.ndar
     return np.asarray(amps), np.asarray(poss), np.asarray(quats)
 
 
-def _at_pose(problem, pos, quat):
-    return problem.replace(obj=dataclasses.replace(problem.obj, pos=pos, quat=quat))
-
-
 # --------------------------------------------------------------------------------------------
 # Tracking
 # --------------------------------------------------------------------------------------------
@@ -154,7 +151,7 @@ def _at_pose(problem, pos, quat):
 
 def _track(problem, fingers, contacts, q0, pos, quat):
     def step(q, pose):
-        ev = fitness.evaluate_contacts(_at_pose(problem, *pose), fingers, contacts, q_init=q)
+        ev = fitness.evaluate_contacts(at_pose(problem, *pose), fingers, contacts, q_init=q)
         return ev.q, ev
 
     return jax.lax.scan(step, q0, (pos, quat))[1]
@@ -607,7 +604,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
         furthest = (list(builder.steps), index, pos, quat, amplitude, q_full, grasp.q)
         for retreat in range(config.max_retreats + 1):
             key, sub = jax.random.split(key)
-            here = _at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
+            here = at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
             ahead = (_window(poss, index, config.window), _window(quats, index, config.window))
             found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead,
                              in_place < config.max_in_place)

@@ -18,6 +18,7 @@ import numpy as np
 from jaxgrasp import chromosome as chrom
 from jaxgrasp.errors import ParameterError
 from jaxgrasp.forces import ForceConfig
+from jaxgrasp.geometry import euler_xyz_to_mat, quat_to_mat
 
 #: Table I of the paper: (A1, A2, A3) for the grasping forces, manipulability and joint terms.
 WEIGHT_PRESETS = {
@@ -206,7 +207,7 @@ def orientation_scan(n_axes: int = 64, n_rolls: int = 4) -> np.ndarray:
         x0 /= np.linalg.norm(x0)
         for roll in np.arange(n_rolls) * 2 * np.pi / n_rolls:
             x = np.cos(roll) * x0 + np.sin(roll) * np.cross(y, x0)
-            angles.append(chrom.frame_angles(np.stack([x, y, np.cross(x, y)], axis=1)))
+            angles.append(np.asarray(chrom.frame_angles(np.stack([x, y, np.cross(x, y)], axis=1))))
     return np.asarray(angles)
 
 
@@ -231,6 +232,19 @@ def nominal_angles(problem: GraspProblem) -> np.ndarray:
     fit = np.where(np.asarray(ev.feasible), np.asarray(ev.fitness), np.inf)
     best = np.lexsort((residual, fit, failed))[0]
     return angles[best]
+
+
+def at_pose(problem: GraspProblem, pos: jnp.ndarray, quat: jnp.ndarray) -> GraspProblem:
+    """`problem` with its object at `pos`, `quat` (hand frame; Shape (3,), (4,) w, x, y, z).
+
+    The nominal grasp plane is the hand's: it keeps its orientation in the hand frame, so its
+    angles in the object frame turn against the object's rotation (a rotation task would
+    otherwise sample its regrasps about a plane turned with the object, away from the hand).
+    """
+    old, new = quat_to_mat(problem.obj.quat), quat_to_mat(quat)
+    plane = new.T @ old @ euler_xyz_to_mat(problem.nominal_angles)
+    return problem.replace(obj=dataclasses.replace(problem.obj, pos=pos, quat=quat),
+                           nominal_angles=chrom.frame_angles(plane))
 
 
 def _check_finite(name, value):

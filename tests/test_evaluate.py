@@ -152,3 +152,30 @@ def test_reach_follows_the_task_as_tracking_does(cylinder_problem):
     still = ahead.replace(ahead_pos=jnp.broadcast_to(p.obj.pos, ahead.ahead_pos.shape),
                           ahead_quat=jnp.broadcast_to(p.obj.quat, ahead.ahead_quat.shape))
     assert (np.asarray(evaluate(still, x).reach) == horizon).all()
+
+
+def test_the_nominal_grasp_plane_stays_with_the_hand(cylinder_problem):
+    """`at_pose` turns the object but not the hand's nominal grasp plane: its hand-frame
+    rotation is unchanged, and the GA's draws about it stay as often feasible as at the start
+    pose (the cylinder is symmetric about its axis), where the plane turned with the object
+    (the planner's regrasps before the fix) leaves next to none feasible."""
+    import dataclasses
+
+    from jaxgrasp.geometry import axis_angle_quat, euler_xyz_to_mat, quat_mul, quat_to_mat
+    from jaxgrasp.problem import at_pose
+
+    p = cylinder_problem
+    turn = axis_angle_quat(jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(np.radians(120.0)))
+    quat = quat_mul(turn, p.obj.quat)
+    moved = at_pose(p, p.obj.pos, quat)
+    in_hand = lambda q: quat_to_mat(q.obj.quat) @ euler_xyz_to_mat(q.nominal_angles)  # noqa: E731
+    np.testing.assert_allclose(in_hand(moved), in_hand(p), atol=1e-5)
+    turned_along = p.replace(obj=dataclasses.replace(p.obj, quat=quat))
+
+    def feasible_share(q):
+        x = chrom.sample(jax.random.key(3), q.obj.shape, 512, q.gene_lo, q.gene_hi,
+                         q.nominal_angles, q.angle_spread)
+        return float(np.mean(np.asarray(evaluate(q, x).feasible)))
+
+    start, kept, turned = (feasible_share(q) for q in (p, moved, turned_along))
+    assert start > 0.02 and kept > 0.5 * start and turned < 0.25 * start, (start, kept, turned)
