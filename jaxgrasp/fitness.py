@@ -136,14 +136,13 @@ def _holds_fail(problem, contacts: chrom.Contacts) -> jnp.ndarray:
     return jnp.any(problem.holds_active & ~ok)
 
 
-def gait_clash(problem, q_new: jnp.ndarray) -> jnp.ndarray:
+def gait_clash(problem, new: hand.Capsules) -> jnp.ndarray:
     """Whether a finger placed early meets a finger not yet moved, during the regrasp gait.
 
-    q_new: Shape (F, J), the new grasp's posture. Finger a stands at its new posture while
+    new: the capsules of the new grasp's posture. Finger a stands at its new posture while
     finger b is still at its current one (`problem.q_rest`) where `problem.placed_before[a, b]`;
     their links must keep `problem.margin`. Shape () bool.
     """
-    new = hand.link_capsules(problem.kin, q_new.reshape(-1))
     old = hand.link_capsules(problem.kin, problem.q_rest.reshape(-1))
     pair_i, pair_j = problem.capsule_pairs
     early = jnp.concatenate([pair_i, pair_j])  # both orders: either capsule may be the new one
@@ -172,7 +171,12 @@ def clearances(problem, q_full: jnp.ndarray, touching: jnp.ndarray):
     may touch at the contact) count only when they penetrate: their clearance is reported as
     `margin` unless negative. Shape: (), (), ().
     """
-    caps = hand.link_capsules(problem.kin, q_full.reshape(-1))
+    return capsule_clearances(problem, hand.link_capsules(problem.kin, q_full.reshape(-1)),
+                              touching)
+
+
+def capsule_clearances(problem, caps: hand.Capsules, touching: jnp.ndarray):
+    """`clearances` of a posture's capsules (`hand.link_capsules`)."""
     to_obj = collision.object_clearances(problem.obj, caps.p0, caps.p1, caps.radius)
     palm = caps.finger_of < 0
     at_contact = jnp.where(palm, False, touching[caps.finger_of])
@@ -225,10 +229,13 @@ def evaluate_contacts(
     q_full = problem.q_rest.at[fingers].set(q)
     touching = jnp.zeros(q_full.shape[0], bool).at[problem.free_finger].set(
         problem.free_touching).at[fingers].set(True)
-    obj_gap, finger_gap, palm_gap = clearances(problem, q_full, touching)
+    caps = hand.link_capsules(problem.kin, q_full.reshape(-1))
+    obj_gap, finger_gap, palm_gap = capsule_clearances(problem, caps, touching)
     bits |= flag("collision_object", obj_gap < problem.margin)
     bits |= flag("collision_fingers", finger_gap < problem.margin)
     bits |= flag("collision_palm", palm_gap < problem.margin)
+    if problem.check_holds:
+        bits |= flag("gait_clash", gait_clash(problem, caps))
     forbidden = jax.vmap(lambda p, n: objects.forbidden_mask(obj, p, n))(
         contacts.points, contacts.normals
     )
@@ -329,8 +336,6 @@ def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     )
     if problem.check_holds:
         extra |= jnp.where(_holds_fail(problem, contacts), REASON_BIT["gait_hold"], 0)
-        q_new = ev.q_full.reshape(problem.q_rest.shape)
-        extra |= jnp.where(gait_clash(problem, q_new), REASON_BIT["gait_clash"], 0)
     bits = ev.reasons | extra.astype(jnp.int32)
     feasible = bits == 0
     score = ev.fitness

@@ -179,7 +179,8 @@ class GAConfig:
         "evaluations",
         "retries",
         "history",
-        "initial_best",
+        "initial_population",
+        "initial_fitness",
         "converged",
         "feasible_found",
         "done",
@@ -205,8 +206,10 @@ class GAState:
     """Rounds drawn beyond the first, initial population and crossover (int32)."""
     history: jax.Array
     """Shape: (G_max,), best fitness after each generation (``inf`` not yet run)."""
-    initial_best: jax.Array
-    """Best fitness of the initial population."""
+    initial_population: jax.Array
+    """Shape: (N, D), the feasible initial population, sorted by fitness."""
+    initial_fitness: jax.Array
+    """Shape: (N,), its fitness, ascending."""
     converged: jax.Array
     """The stability test stopped the run (bool)."""
     feasible_found: jax.Array
@@ -229,6 +232,8 @@ class GAState:
         "retries",
         "population",
         "population_fitness",
+        "initial_population",
+        "initial_fitness",
         "converged",
         "feasible_found",
     ],
@@ -253,6 +258,11 @@ class GAResult:
     population: jax.Array
     """Shape: (N, D), the final population, sorted by fitness."""
     population_fitness: jax.Array
+    """Shape: (N,), ascending."""
+    initial_population: jax.Array
+    """Shape: (N, D), the feasible initial population, sorted by fitness: more diverse than
+    the final one, which a converged run fills with copies of its best."""
+    initial_fitness: jax.Array
     """Shape: (N,), ascending."""
     converged: bool | jax.Array
     """Stopped by the stability test (not by ``max_generations``)."""
@@ -414,7 +424,8 @@ def init(
         evaluations=rounds * draws,
         retries=rounds - 1,
         history=jnp.full((config.max_generations,), jnp.inf, space.lo.dtype),
-        initial_best=fitness[0],
+        initial_population=population,
+        initial_fitness=fitness,
         converged=jnp.zeros((), bool),
         feasible_found=feasible_found,
         done=~feasible_found,
@@ -510,7 +521,8 @@ def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GA
     window = config.stable_generations
     if window > 0:
         past_index = generation - 1 - window
-        past = jnp.where(past_index >= 0, history[jnp.maximum(past_index, 0)], state.initial_best)
+        past = jnp.where(past_index >= 0, history[jnp.maximum(past_index, 0)],
+                         state.initial_fitness[0])
         converged = (generation >= window) & (past - best <= config.stable_rtol * jnp.abs(past))
     else:
         converged = jnp.zeros((), bool)
@@ -579,6 +591,8 @@ def result(state: GAState) -> GAResult:
         retries=state.retries,
         population=state.population,
         population_fitness=state.fitness,
+        initial_population=state.initial_population,
+        initial_fitness=state.initial_fitness,
         converged=state.converged,
         feasible_found=state.feasible_found,
     )

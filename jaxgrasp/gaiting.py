@@ -73,7 +73,8 @@ _log = logging.getLogger(__name__)
 class PlannerConfig:
     """Planner settings (static).
 
-    regrasp_runs: GA runs per regrasp option (their final populations are the candidates).
+    regrasp_runs: GA runs per regrasp option (their final and initial populations are the
+      candidates).
     candidates: how many of the best candidates the gaiting search examines.
     lift_height: lift-off height above a contact along its normal (m).
     path_samples: collision samples per path segment.
@@ -732,13 +733,15 @@ N_ASSIGNMENTS = 10
 def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
     """New grasp, free finger, posture and gaiting moves, or a string saying why none.
 
-    The GA runs for every `regrasp_options` entry at once; their final populations give
-    `config.candidates` distinct feasible candidates, whose gaiting sequences are checked in
-    one batched call; each candidate with a feasible sequence is then tracked ahead through
-    the next window of the task, and must go on for at least one step. Choice: fewest moves,
-    then GA fitness, then closure margin; with `config.lookahead`, the candidate that tracks
-    furthest comes first. When none can go on and `in_place_ok`, the reachable candidate whose
-    joints have the most room (`joint_room`) is taken, for another regrasp at the same pose.
+    The GA runs for every `regrasp_options` entry at once; their final and initial
+    populations give `config.candidates` distinct feasible candidates (a converged final
+    population is one grasp, often with one blocked gait path), whose gaiting sequences are
+    checked in one batched call; each candidate with a feasible sequence is then tracked
+    ahead through the next window of the task, and must go on for at least one step. Choice:
+    fewest moves, then GA fitness, then closure margin; with `config.lookahead`, the candidate
+    that tracks furthest comes first. When none can go on and `in_place_ok`, the reachable
+    candidate whose joints have the most room (`joint_room`) is taken, for another regrasp at
+    the same pose.
     """
     options = regrasp_options(grasp.fingers, free)
     n_fingers = q_full.shape[0]
@@ -749,15 +752,19 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     runs, problems = _synthesize(config, key, [
         with_ahead(p, config, ahead)
         for p in regrasp_problems(problem, options, q_full, points, normals)])
-    pop = np.asarray(runs.population).reshape(-1, 7)
-    fit = np.asarray(runs.population_fitness).reshape(-1)
-    pop_run = np.repeat(np.arange(runs.population.shape[0]), runs.population.shape[1])
+    # Final populations and the (more diverse) feasible initial ones: (R, 2 N_pop, ...).
+    pop = np.concatenate([runs.population, runs.initial_population], axis=1)
+    fit = np.concatenate([runs.population_fitness, runs.initial_fitness], axis=1).reshape(-1)
+    pop_run = np.repeat(np.arange(pop.shape[0]), pop.shape[1])
+    pop = pop.reshape(-1, 7)
     run_option = pop_run // config.regrasp_runs
-    order = _diverse_candidates(pop, fit, run_option, config.candidates)
+    width = np.asarray(problem.gene_hi - problem.gene_lo)
+    order = _diverse_candidates(pop, fit, run_option, config.candidates, width)
     if order.size == 0:
         best = jax.tree.map(lambda x: np.asarray(x)[0], runs.evaluation)
-        return "the GA found no feasible grasp (" + ", ".join(
-            fitness.reason_names(int(best.reasons))) + ")"
+        return (f"the GA found no feasible grasp in {len(runs.evaluations)} runs of "
+                f"{int(np.asarray(runs.evaluations)[0])} draws (the first run's best: "
+                + ", ".join(fitness.reason_names(int(best.reasons))) + ")")
     order = np.resize(order, config.candidates)  # a fixed K: one compiled search
     option = run_option[order]
     decoded = _decode_candidates(jax.tree.map(lambda x: x[jnp.asarray(pop_run[order])], problems),
@@ -792,21 +799,33 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     return new, int(options.leaving[option[k]]), q_end, moves
 
 
-def _diverse_candidates(pop, fit, groups, k: int) -> np.ndarray:
-    """Indices of up to `k` feasible, distinct individuals, the groups (N,) taking turns.
+#: Two candidates of one regrasp option differ when some gene differs by at least this
+#: fraction of its range (angles on the short arc).
+MIN_SEPARATION = 0.05
+
+
+def _diverse_candidates(pop, fit, groups, k: int, width) -> np.ndarray:
+    """Indices of up to `k` feasible, distinct individuals (N, 7), the groups (N,) taking turns.
 
     A converged population repeats its best individual, and one regrasp option's best grasps
-    would crowd out the others': the best of each group comes first, then each one's second
-    best, and so on (ties by fitness).
+    would crowd out the others': each group's individuals are taken best first, skipping any
+    within `MIN_SEPARATION` of one already taken (`width` (7,): the genes' ranges); then the
+    groups take turns, each one's best first, then each one's second, and so on.
     """
-    distinct = np.zeros(len(fit), bool)
-    distinct[np.unique(np.round(pop, 6), axis=0, return_index=True)[1]] = True
-    idx = np.flatnonzero(distinct & np.isfinite(fit))
+    idx = np.flatnonzero(np.isfinite(fit))
     group = np.asarray(groups)[idx]
-    rank = np.empty(len(idx), int)
+    rank = np.full(len(idx), -1)
     for g in np.unique(group):
         members = np.flatnonzero(group == g)
-        rank[members[np.argsort(fit[idx[members]], kind="stable")]] = np.arange(len(members))
+        taken = []
+        for m in members[np.argsort(fit[idx[members]], kind="stable")]:
+            d = np.abs(pop[idx[m]] - pop[idx[taken]]) / width if taken else np.ones((1, 7))
+            d = np.where(chrom.PERIODIC, np.minimum(d, 1 - d), d)
+            if np.all(d.max(axis=1) >= MIN_SEPARATION):
+                rank[m] = len(taken)
+                taken.append(m)
+    keep = rank >= 0
+    idx, rank = idx[keep], rank[keep]
     return idx[np.lexsort((fit[idx], rank))][:k]
 
 

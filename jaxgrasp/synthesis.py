@@ -18,6 +18,7 @@ class Synthesis(NamedTuple):
     chromosome: Shape (7,), the best grasp. evaluation: its `fitness.Evaluation`.
     history: Shape (G_max,), best fitness per generation. generations, evaluations: ints.
     population: Shape (N_pop, 7), sorted by fitness. population_fitness: Shape (N_pop,).
+    initial_population, initial_fitness: the same of the feasible initial population.
     feasible_found: bool, False when no feasible initial grasp was found.
     """
 
@@ -28,6 +29,8 @@ class Synthesis(NamedTuple):
     evaluations: jnp.ndarray
     population: jnp.ndarray
     population_fitness: jnp.ndarray
+    initial_population: jnp.ndarray
+    initial_fitness: jnp.ndarray
     feasible_found: jnp.ndarray
 
 
@@ -73,6 +76,8 @@ def _result(problem, res: ga.GAResult, evaluation) -> Synthesis:
         evaluations=res.evaluations,
         population=res.population,
         population_fitness=res.population_fitness,
+        initial_population=res.initial_population,
+        initial_fitness=res.initial_fitness,
         feasible_found=res.feasible_found,
     )
 

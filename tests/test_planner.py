@@ -7,21 +7,15 @@ the object pose, its joints are checked against the MJCF ranges, and every holdi
 re-checked for force closure with the qhull Ferrari–Canny reference.
 """
 
-import itertools
 from functools import partial
 
 import jax
-import mujoco
 import numpy as np
 import pytest
-from reference_grasp import exact_closure_margins, ferrari_canny_l1
+from plan_checks import check_closure, check_contacts, check_joint_limits
 
 from jaxgrasp import gaiting
-from jaxgrasp.geometry import quat_to_mat
 from jaxgrasp.plan import Plan
-
-CONTACT_TOL = 5e-4  # m, the issue's 0.5 mm
-
 
 
 def _rotation(problem, degrees):
@@ -64,17 +58,6 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, s
     assert np.degrees(s.amplitude_reached) == pytest.approx(angles[0], abs=1e-3)
 
 
-def _tip_centres(hand, q16):
-    data = mujoco.MjData(hand.mj_model)
-    data.qpos[:] = hand.qpos(q16)
-    mujoco.mj_kinematics(hand.mj_model, data)
-    tips = []
-    for body, offset in zip(hand.tip_bodies, hand.tip_offsets, strict=True):
-        b = mujoco.mj_name2id(hand.mj_model, mujoco.mjtObj.mjOBJ_BODY, body)
-        tips.append(data.xpos[b] + data.xmat[b].reshape(3, 3) @ offset)
-    return np.asarray(tips)
-
-
 def test_plan_progresses(rotation_plan):
     """The plan tracks to a limit, regrasps once with a gait, and tracks on."""
     s = rotation_plan.summary
@@ -88,53 +71,17 @@ def test_plan_progresses(rotation_plan):
 
 
 def test_every_contact_matches_mujoco_kinematics(lms, rotation_plan):
-    radius = dict(zip(lms.finger_names, lms.tip_radius, strict=True))
-    for step in rotation_plan.steps:
-        tips = dict(zip(lms.finger_names, _tip_centres(lms, step.q), strict=True))
-        rot = np.asarray(quat_to_mat(step.object_quat))
-        for finger, point in step.contacts.items():
-            if point is None:
-                continue
-            p_hand = step.object_pos + rot @ point
-            gap = np.linalg.norm(tips[finger] - p_hand) - radius[finger]
-            assert abs(gap) <= CONTACT_TOL, (step.kind, finger, gap)
+    check_contacts(lms, rotation_plan)
 
 
 def test_joint_limits(lms, rotation_plan):
-    lo, hi = lms.mj_model.jnt_range[:, 0], lms.mj_model.jnt_range[:, 1]
-    for step in rotation_plan.steps:
-        qpos = lms.qpos(step.q)
-        assert np.all(qpos >= lo - 1e-6) and np.all(qpos <= hi + 1e-6), step.kind
+    check_joint_limits(lms, rotation_plan)
 
 
-def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan,
+def test_holding_grasps_are_force_closure_by_qhull(cylinder_problem, rotation_plan,
                                                    small_planner):
-    """Every step with three or more contacts holds: the Ferrari–Canny ε (qhull) of all its
-    contacts is positive, or 0 (the origin on the pyramids' hull) with the exact cones' margin
-    of one of its three-contact grasps positive. A place step has four contacts."""
-    shape = cylinder_problem.obj.shape
-    mu = float(cylinder_problem.obj.mu)
-    checked = set()
-    for step in rotation_plan.steps:
-        if not step.force_closure:
-            continue
-        touching = [f for f, p in step.contacts.items() if p is not None]
-        assert len(touching) >= 3
-        rot = np.asarray(quat_to_mat(step.object_quat))
-        points = np.stack([step.object_pos + rot @ step.contacts[f] for f in touching])
-        normals = np.stack([-(rot @ np.asarray(shape.normal(step.contacts[f]))) for f in touching])
-        assert step.margin >= small_planner.min_closure_margin - 1e-6, step.kind
-        # The pyramids are inscribed in the cones: qhull must never find the origin outside
-        # their hull. With lateral contacts (horizontal normals through the axis) it lies
-        # exactly on the hull's boundary (ε = ±1e-17, also at 64 facets), which proves
-        # nothing either way, so the exact cones (clarabel SOCP) must then hold it strictly.
-        eps = ferrari_canny_l1(points, normals, mu, points.mean(axis=0), facets=32,
-                               torque_scale=0.015)
-        triples = np.array(list(itertools.combinations(range(len(touching)), 3)))
-        exact = exact_closure_margins(points[triples], normals[triples],
-                                      np.full(len(triples), mu), 0.015).max()
-        assert eps > -1e-9 and (eps > 1e-9 or exact > 0), (step.kind, touching, eps, exact)
-        checked.add(len(touching))
+    checked = check_closure(rotation_plan, cylinder_problem.obj.shape,
+                            float(cylinder_problem.obj.mu), small_planner.min_closure_margin)
     assert checked == {3, 4}, checked  # gait steps with four contacts are checked too
 
 
@@ -229,7 +176,8 @@ def test_gait_clash_against_sampled_capsule_distances(lms, cylinder_problem, ear
     @jax.jit
     @partial(jax.vmap, in_axes=(0, 0, None))
     def clash(old, new, placed_before):
-        return fitness.gait_clash(p.replace(q_rest=old, placed_before=placed_before), new)
+        new_caps = hand.link_capsules(p.kin, new.reshape(-1))
+        return fitness.gait_clash(p.replace(q_rest=old, placed_before=placed_before), new_caps)
 
     got = np.asarray(clash(jnp.asarray(q_old, dtype), jnp.asarray(q_new, dtype), pb))
     assert not clash(jnp.asarray(q_old, dtype), jnp.asarray(q_new, dtype), np.zeros_like(pb)).any()

@@ -1,0 +1,88 @@
+"""Independent checks of a plan's steps: MuJoCo C kinematics, joint limits, qhull closure.
+
+Used by the planner tests (a plan made in the session) and by the demo-plan tests (the
+committed `plan.json` files).
+"""
+
+import itertools
+
+import jax
+import mujoco
+import numpy as np
+from reference_grasp import exact_closure_margins, ferrari_canny_l1
+
+from jaxgrasp.geometry import quat_to_mat
+
+CONTACT_TOL = 5e-4  # m, the issue's 0.5 mm
+
+
+@jax.jit
+def _normals(shape, points):
+    return jax.vmap(shape.normal)(points)
+
+
+def _tip_centres(hand, q16):
+    data = mujoco.MjData(hand.mj_model)
+    data.qpos[:] = hand.qpos(q16)
+    mujoco.mj_kinematics(hand.mj_model, data)
+    tips = []
+    for body, offset in zip(hand.tip_bodies, hand.tip_offsets, strict=True):
+        b = mujoco.mj_name2id(hand.mj_model, mujoco.mjtObj.mjOBJ_BODY, body)
+        tips.append(data.xpos[b] + data.xmat[b].reshape(3, 3) @ offset)
+    return np.asarray(tips)
+
+
+def check_contacts(hand, plan):
+    """Every step's fingertips (MuJoCo C) lie on its contacts moved by the object pose."""
+    radius = dict(zip(hand.finger_names, hand.tip_radius, strict=True))
+    for step in plan.steps:
+        tips = dict(zip(hand.finger_names, _tip_centres(hand, step.q), strict=True))
+        rot = np.asarray(quat_to_mat(step.object_quat))
+        for finger, point in step.contacts.items():
+            if point is None:
+                continue
+            p_hand = step.object_pos + rot @ point
+            gap = np.linalg.norm(tips[finger] - p_hand) - radius[finger]
+            assert abs(gap) <= CONTACT_TOL, (step.kind, finger, gap)
+
+
+def check_joint_limits(hand, plan):
+    """Every step's joints lie in the MJCF ranges."""
+    lo, hi = hand.mj_model.jnt_range[:, 0], hand.mj_model.jnt_range[:, 1]
+    for step in plan.steps:
+        qpos = hand.qpos(step.q)
+        assert np.all(qpos >= lo - 1e-6) and np.all(qpos <= hi + 1e-6), step.kind
+
+
+def check_closure(plan, shape, mu, min_margin) -> set:
+    """Every step with three or more contacts holds: the Ferrari–Canny ε (qhull) of all its
+    contacts is positive, or 0 (the origin on the pyramids' hull) with the exact cones' margin
+    of one of its three-contact grasps positive. A place step has four contacts. Force closure
+    is invariant under a rigid motion of the grasp, so each set of contacts is checked once, in
+    the object frame, however many steps hold the object with it. Returns the contact counts
+    checked."""
+    checked, done = set(), set()
+    for step in plan.steps:
+        if not step.force_closure:
+            continue
+        assert step.margin >= min_margin - 1e-6, step.kind
+        touching = [f for f, p in step.contacts.items() if p is not None]
+        assert len(touching) >= 3
+        points = np.stack([step.contacts[f] for f in touching])
+        key = points.round(12).tobytes()
+        if key in done:
+            continue
+        done.add(key)
+        normals = -np.asarray(_normals(shape, points))
+        # The pyramids are inscribed in the cones: qhull must never find the origin outside
+        # their hull. With lateral contacts (horizontal normals through the axis) it lies
+        # exactly on the hull's boundary (ε = ±1e-17, also at 64 facets), which proves
+        # nothing either way, so the exact cones (clarabel SOCP) must then hold it strictly.
+        eps = ferrari_canny_l1(points, normals, mu, points.mean(axis=0), facets=32,
+                               torque_scale=0.015)
+        triples = np.array(list(itertools.combinations(range(len(touching)), 3)))
+        exact = exact_closure_margins(points[triples], normals[triples],
+                                      np.full(len(triples), mu), 0.015).max()
+        assert eps > -1e-9 and (eps > 1e-9 or exact > 0), (step.kind, touching, eps, exact)
+        checked.add(len(touching))
+    return checked

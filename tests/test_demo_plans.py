@@ -1,0 +1,27 @@
+"""The committed demo plans (`benchmarks/results/plans/`, the CLI's `plan.json` of the
+README's tasks) pass the planner tests' independent checks: MuJoCo C contacts, joint
+limits, qhull closure."""
+
+from pathlib import Path
+
+import pytest
+from plan_checks import check_closure, check_contacts, check_joint_limits
+
+from jaxgrasp import gaiting
+from jaxgrasp.objects import make_object
+from jaxgrasp.plan import Plan
+
+DEMO_PLANS = sorted((Path(__file__).parents[1] / "benchmarks" / "results" / "plans").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", DEMO_PLANS, ids=[p.stem for p in DEMO_PLANS])
+def test_demo_plan_checks_independently(path, lms, allegro):
+    plan = Plan.load(path)
+    hand = {"lms": lms, "allegro": allegro}[plan.hand]
+    o = plan.object
+    sizes = {k: o[k] for k in ("radius", "height", "size") if k in o}
+    shape = make_object(o["kind"], **sizes).shape
+    check_contacts(hand, plan)
+    check_joint_limits(hand, plan)
+    margin = gaiting.PlannerConfig().min_closure_margin
+    assert check_closure(plan, shape, o["mu"], margin) >= {3}, path.name
