@@ -108,14 +108,22 @@ def decode(shape, chromosome: jnp.ndarray) -> Contacts:
     return Contacts(points=points, normals=normals, hit=hit)
 
 
-def frame_angles(rot) -> jnp.ndarray:
-    """(φ1, φ2, φ3) of a rotation matrix R = Rz(φ3)·Ry(φ2)·Rx(φ1). Shape: (3,)."""
-    rot = jnp.asarray(rot)
-    return jnp.stack([
-        jnp.arctan2(rot[2, 1], rot[2, 2]),
-        -jnp.arcsin(jnp.clip(rot[2, 0], -1.0, 1.0)),
-        jnp.arctan2(rot[1, 0], rot[0, 0]),
-    ])
+def frame_angles(rot):
+    """(φ1, φ2, φ3) of rotation matrices R = Rz(φ3)·Ry(φ2)·Rx(φ1). Shape: (..., 3, 3) → (..., 3).
+
+    At gimbal lock (φ2 = ±90°, where only φ3 ∓ φ1 is defined) φ1 is 0. NumPy in, NumPy out
+    (float64 on the host); anything else goes through jax.numpy (traceable).
+    """
+    xp = np if isinstance(rot, np.ndarray) else jnp
+    rot = xp.asarray(rot)
+    c2 = xp.hypot(rot[..., 0, 0], rot[..., 1, 0])  # |cos φ2|
+    locked = c2 < 1e-6
+    return xp.stack([
+        xp.where(locked, 0.0, xp.arctan2(rot[..., 2, 1], rot[..., 2, 2])),
+        xp.arctan2(-rot[..., 2, 0], c2),
+        xp.where(locked, xp.arctan2(-rot[..., 0, 1], rot[..., 1, 1]),
+                 xp.arctan2(rot[..., 1, 0], rot[..., 0, 0])),
+    ], axis=-1)
 
 
 def sample(

@@ -207,7 +207,8 @@ class GAState:
     history: jax.Array
     """Shape: (G_max,), best fitness after each generation (``inf`` not yet run)."""
     initial_population: jax.Array
-    """Shape: (N, D), the feasible initial population, sorted by fitness."""
+    """Shape: (N, D), the initial population, sorted by fitness (feasible rows repeated when
+    fewer than N were found; ``inf`` fitness when none was)."""
     initial_fitness: jax.Array
     """Shape: (N,), its fitness, ascending."""
     converged: jax.Array
@@ -260,8 +261,8 @@ class GAResult:
     population_fitness: jax.Array
     """Shape: (N,), ascending."""
     initial_population: jax.Array
-    """Shape: (N, D), the feasible initial population, sorted by fitness: more diverse than
-    the final one, which a converged run fills with copies of its best."""
+    """Shape: (N, D), the initial population, sorted by fitness (as ``GAState``'s): more
+    diverse than the final one, which a converged run fills with copies of its best."""
     initial_fitness: jax.Array
     """Shape: (N,), ascending."""
     converged: bool | jax.Array

@@ -759,6 +759,7 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     pop = pop.reshape(-1, 7)
     run_option = pop_run // config.regrasp_runs
     width = np.asarray(problem.gene_hi - problem.gene_lo)
+    width = np.where(width > 0, width, 1.0)
     order = _diverse_candidates(pop, fit, run_option, config.candidates, width)
     if order.size == 0:
         best = jax.tree.map(lambda x: np.asarray(x)[0], runs.evaluation)

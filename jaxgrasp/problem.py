@@ -200,15 +200,15 @@ def orientation_scan(n_axes: int = 64, n_rolls: int = 4) -> np.ndarray:
     z = 1 - 2 * k / n_axes
     phi = np.pi * (1 + 5**0.5) * k
     axes = np.stack([np.sqrt(1 - z**2) * np.cos(phi), np.sqrt(1 - z**2) * np.sin(phi), z], 1)
-    angles = []
+    frames = []
     for y in axes:
         helper = np.eye(3)[np.argmin(np.abs(y))]
         x0 = np.cross(y, helper)
         x0 /= np.linalg.norm(x0)
         for roll in np.arange(n_rolls) * 2 * np.pi / n_rolls:
             x = np.cos(roll) * x0 + np.sin(roll) * np.cross(y, x0)
-            angles.append(np.asarray(chrom.frame_angles(np.stack([x, y, np.cross(x, y)], axis=1))))
-    return np.asarray(angles)
+            frames.append(np.stack([x, y, np.cross(x, y)], axis=1))
+    return chrom.frame_angles(np.asarray(frames))
 
 
 def nominal_angles(problem: GraspProblem) -> np.ndarray:
@@ -243,8 +243,9 @@ def at_pose(problem: GraspProblem, pos: jnp.ndarray, quat: jnp.ndarray) -> Grasp
     """
     old, new = quat_to_mat(problem.obj.quat), quat_to_mat(quat)
     plane = new.T @ old @ euler_xyz_to_mat(problem.nominal_angles)
+    angles = chrom.frame_angles(plane).astype(problem.nominal_angles.dtype)
     return problem.replace(obj=dataclasses.replace(problem.obj, pos=pos, quat=quat),
-                           nominal_angles=chrom.frame_angles(plane))
+                           nominal_angles=angles)
 
 
 def _check_finite(name, value):

@@ -58,9 +58,10 @@ def check_closure(plan, shape, mu, min_margin) -> set:
     """Every step with three or more contacts holds: the Ferrari–Canny ε (qhull) of all its
     contacts is positive, or 0 (the origin on the pyramids' hull) with the exact cones' margin
     of one of its three-contact grasps positive. A place step has four contacts. Force closure
-    is invariant under a rigid motion of the grasp, so each set of contacts is checked once, in
-    the object frame, however many steps hold the object with it. Returns the contact counts
-    checked."""
+    is invariant under a rigid motion of the grasp (the pyramids' ε up to their facets'
+    orientation about each normal; the exact cones' margin exactly), so each set of contacts
+    is checked once, in the object frame, however many steps hold the object with it. Returns
+    the contact counts checked."""
     checked, done = set(), set()
     for step in plan.steps:
         if not step.force_closure:

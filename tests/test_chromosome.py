@@ -84,9 +84,14 @@ def test_paper_equilateral_grasp():
 
 def test_frame_angles_invert_the_rotation():
     rng = np.random.default_rng(0)
-    for phi in rng.uniform(-np.pi, np.pi, (50, 3)) * [1, 0.49, 1]:
+    phis = rng.uniform(-np.pi, np.pi, (50, 3)) * [1, 0.49, 1]
+    rots = np.stack([np.asarray(euler_xyz_to_mat(jnp.asarray(phi))) for phi in phis])
+    np.testing.assert_allclose(chrom.frame_angles(rots), phis, atol=TOL["frame"])  # batched
+    # At gimbal lock (φ2 = ±90°) only the rotation is defined: the angles must rebuild it.
+    for phi in ([0.7, np.pi / 2, -0.4], [-1.2, -np.pi / 2, 2.0], [0.3, np.pi / 2 - 1e-7, 0.1]):
         rot = np.asarray(euler_xyz_to_mat(jnp.asarray(phi)))
-        np.testing.assert_allclose(chrom.frame_angles(rot), phi, atol=TOL["frame"])
+        back = np.asarray(euler_xyz_to_mat(chrom.frame_angles(rot)))
+        np.testing.assert_allclose(back, rot, atol=TOL["frame"])
 
 
 def test_cup_opening_is_a_miss():

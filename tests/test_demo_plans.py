@@ -1,6 +1,7 @@
 """The committed demo plans (`benchmarks/results/plans/`, the CLI's `plan.json` of the
 README's tasks) pass the planner tests' independent checks: MuJoCo C contacts, joint
-limits, qhull closure."""
+limits, qhull closure. These check committed results, not the current code's plans (a
+demo plan takes 10–20 minutes on a 2-core CPU)."""
 
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from jaxgrasp.objects import make_object
 from jaxgrasp.plan import Plan
 
 DEMO_PLANS = sorted((Path(__file__).parents[1] / "benchmarks" / "results" / "plans").glob("*.json"))
+assert DEMO_PLANS, "no committed demo plan found"
 
 
 @pytest.mark.parametrize("path", DEMO_PLANS, ids=[p.stem for p in DEMO_PLANS])
