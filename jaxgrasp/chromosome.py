@@ -117,7 +117,7 @@ def frame_angles(rot):
     xp = np if isinstance(rot, np.ndarray) else jnp
     rot = xp.asarray(rot)
     c2 = xp.hypot(rot[..., 0, 0], rot[..., 1, 0])  # |cos φ2|
-    locked = c2 < 1e-6
+    locked = c2 < 10 * xp.finfo(rot.dtype).eps  # there the error of φ1 = 0 is about c2
     return xp.stack([
         xp.where(locked, 0.0, xp.arctan2(rot[..., 2, 1], rot[..., 2, 2])),
         xp.arctan2(-rot[..., 2, 0], c2),
