@@ -6,10 +6,7 @@ normalisation bounds estimated as `make_problem` does):
 1. ``synthesize`` with ``GAConfig.paper()`` run to convergence (the stability test), compile
    apart, the median over ``--seeds`` keys of the run time (target: 50 ms on the 2-core CPU);
 2. ``synthesize_many`` of R runs of exactly 100 generations (stability test off), R = 10,000
-   (``--quick``: 16): compile, run time, runs/s and evaluations/s; with ``--retry-rounds``
-   also the same runs with full-size crossover retry rounds (``retry_oversample =
-   oversample``, the GA before session 5) and with none (``max_retries = 0``): under vmap a
-   retry in any one run costs every run of the batch a round;
+   (``--quick``: 16): compile, run time, runs/s and evaluations/s;
 3. pygad (the ``bench`` extra; skipped when not installed) with the paper's sizes (24
    individuals, 12 parents, 6 elites, mutation probability 0.25) driving the NumPy reference
    evaluator (`benchmarks/reference.py`): the wall time to reach the median fitness of (1),
@@ -83,13 +80,9 @@ def converged_synthesis(problem, seeds: int) -> dict:
             "loadavg": os.getloadavg()[0]}
 
 
-def batched_runs(problem, runs: int, **changes) -> dict:
-    """`runs` syntheses of exactly GENERATIONS generations in one compiled call.
-
-    `changes`: GAConfig fields other than the paper preset's (besides the fixed length).
-    """
-    config = ga.GAConfig.paper().replace(max_generations=GENERATIONS, stable_generations=0,
-                                         **changes)
+def batched_runs(problem, runs: int) -> dict:
+    """`runs` syntheses of exactly GENERATIONS generations in one compiled call."""
+    config = ga.GAConfig.paper().replace(max_generations=GENERATIONS, stable_generations=0)
     keys = ga.run_keys(jax.random.key(2), runs)
     start = time.perf_counter()
     block(synthesize_many(problem, keys, config))
@@ -101,7 +94,7 @@ def batched_runs(problem, runs: int, **changes) -> dict:
     fitness = np.asarray(out.evaluation.fitness)
     return {"runs": runs, "generations": GENERATIONS, "compile_and_first_run_s": compile_s,
             "run_s": run_s, "runs_per_s": runs / run_s, "evaluations": evaluations,
-            "max_retries": config.max_retries, "retry_oversample": config.retry_oversample,
+            "crossover_rounds": config.crossover_rounds,
             "evals_per_s": evaluations / run_s,
             "feasible_runs": int(np.sum(np.isfinite(fitness))),
             "median_fitness": float(np.median(fitness)), "loadavg": os.getloadavg()[0]}
@@ -177,8 +170,6 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, default=5, help="converged syntheses timed")
     parser.add_argument("--runs", type=int, help="batched runs (default 16 quick, 10,000 full)")
     parser.add_argument("--cap", type=float, help="pygad time cap in s (60 quick, 600 full)")
-    parser.add_argument("--retry-rounds", action="store_true",
-                        help="also the batched runs with full-size and with no retry rounds")
     args = parser.parse_args(argv)
     runs = args.runs or (16 if args.quick else 10_000)
     cap = args.cap or (60.0 if args.quick else 600.0)
@@ -196,16 +187,6 @@ def main(argv=None) -> dict:
             {"what": f"synthesize_many R={runs} x {GENERATIONS} gen",
              "compile_s": many["compile_and_first_run_s"], "run_s": many["run_s"],
              "fitness": many["median_fitness"]}]
-    if args.retry_rounds:
-        full = ga.GAConfig.paper().oversample
-        for name, changes in (("full_retry_rounds", {"retry_oversample": full}),
-                              ("no_retry_rounds", {"max_retries": 0})):
-            other = batched_runs(problem, runs, **changes)
-            print(f"synthesize_many, {changes}: {runs} runs in {other['run_s']:.2f} s", flush=True)
-            payload[f"batched_{name}"] = other
-            rows.append({"what": f"  the same, {changes}",
-                         "compile_s": other["compile_and_first_run_s"], "run_s": other["run_s"],
-                         "fitness": other["median_fitness"]})
     if pygad is not None:
         cpu = pygad_time_to_target(hand, problem, single["median_fitness"], cap)
         cpu["ratio"] = cpu["time_s"] / single["run_s"]

@@ -21,12 +21,11 @@ The paper's pseudo-code, and how each line is implemented here (``N = pop_size``
   ``n_parents`` (12) best are the parents.
 * **011–015, crossover.** Random pairs of two distinct parents are crossed with probability
   ``p_crossover`` (otherwise the children are copies of the parents); a pair is accepted only
-  if *both* children are feasible (line 013), until ``N`` children are formed. Batched: the
-  first round makes ``oversample * N`` candidate children at once and keeps the first
-  accepted pairs; each further round (at most ``max_retries``) makes ``retry_oversample * N``,
-  enough for the few pairs missing (under vmap a round that one run needs is paid by every
-  run of the batch). Slots still empty after the last round keep the parents (they are
-  feasible).
+  if *both* children are feasible (line 013), until ``N`` children are formed. Batched: each
+  round makes ``N`` candidate children (``N / 2`` pairs) at once and keeps the accepted pairs,
+  until every pair is filled or ``crossover_rounds`` rounds were drawn (under vmap a round
+  that one run needs is paid by every run of the batch). Slots still empty after the last
+  round keep the parents (they are feasible).
 * **016, elitism.** The pseudo-code does not say how the ``N`` children and the "6 best"
   make the new population. Here: the ``n_elite`` (6) best of the previous population compete
   with the ``N`` children, the ``N`` best of these ``N + n_elite`` form the new population, and
@@ -36,7 +35,7 @@ The paper's pseudo-code, and how each line is implemented here (``N = pop_size``
 * **017–020, mutation.** Each of the ``N - n_elite`` (18) others is mutated with probability
   ``p_mutation`` (per individual, as the paper's loop is over individuals); a mutated
   individual is kept only if feasible, else it stays unchanged. All 18 candidates are
-  evaluated in one call (static shapes).
+  evaluated in one call (static shapes), padded to ``N`` rows (see below).
 
 Operators (real-coded): BLX-α blend crossover (each gene of each child uniform in
 ``[min - α d, max + α d]``, ``d = |a - b|``, ``α = blend_alpha``) and Gaussian mutation of every
@@ -50,19 +49,21 @@ Genes live in the box ``[lo, hi]``: an ordinary gene is reflected at the bounds,
 gene lives on the circle ``[lo, hi)`` of period ``hi - lo``, is wrapped, and is blended along
 the short arc.
 
-Cost and counting: a generation makes one fitness call of ``oversample * N`` rows for its first
-crossover round, one of ``retry_oversample * N`` per further round (none unless feasible
-children are rare) and one of ``N - n_elite`` rows for the mutants. ``evaluations`` counts
-every row passed to ``fitness_fn``, ``retries`` every round drawn beyond the first (initial
-population and crossover). Under ``jax.vmap`` (``evolve_many``)
+Cost and counting: a generation is one ``while_loop`` of rounds, each a single fitness call
+of ``n_children`` (``N`` rounded up to pairs) rows: the crossover rounds (usually one or two;
+more only when feasible children are rare), then one round for the mutants, padded with
+copies of the population. The compiled program thus holds ``fitness_fn`` twice (the initial
+population's rounds, ``oversample * N`` rows, and the generation's), which bounds its compile
+time. ``evaluations`` counts every row passed to ``fitness_fn``, ``retries`` every round
+drawn beyond the first (initial population and crossover). Under ``jax.vmap`` (``evolve_many``)
 each ``while_loop`` runs until its slowest run stops; finished runs are frozen (their state no
 longer changes), so a batched run follows the same trajectory as the run alone (its floats may
 differ by rounding where vmap changes how XLA computes ``fitness_fn``).
 
 Randomness: the run's key is split once into the initial population's rounds and a generation
-key; generation ``g`` splits ``fold_in(generation_key, g)`` into its mutation and crossover-round
-keys. A run driven in chunks (``init`` / ``run`` / ``result``) is thus bit-identical to
-``evolve`` with the same key.
+key; generation ``g`` splits ``fold_in(generation_key, g)`` into its crossover key (round ``r``
+draws from ``fold_in(crossover_key, r)``) and its mutation keys. A run driven in chunks
+(``init`` / ``run`` / ``result``) is thus bit-identical to ``evolve`` with the same key.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -100,10 +101,9 @@ class GAConfig:
     max_generations: int = 1000
     stable_generations: int = 30  # 0: no stability test, run to max_generations
     stable_rtol: float = 1e-3
-    oversample: int = 4  # candidates drawn per round, as a multiple of pop_size
-    max_retries: int = 8  # extra crossover rounds when a round gave too few feasible pairs
-    retry_oversample: int = 1  # candidates drawn per extra crossover round, x pop_size
+    oversample: int = 4  # initial candidates drawn per round, as a multiple of pop_size
     max_init_retries: int = 63  # extra rounds for the initial population
+    crossover_rounds: int = 12  # most rounds of n_children candidates for one generation
     mutation_scale_min: float = 1e-3  # Gaussian std, log-uniform in [min, max] * (hi - lo)
     mutation_scale_max: float = 0.3
     blend_alpha: float = 0.5  # BLX-alpha
@@ -134,10 +134,9 @@ class GAConfig:
             ),
             (self.stable_rtol >= 0.0, f"stable_rtol must be >= 0, got {self.stable_rtol}"),
             (self.oversample >= 1, f"oversample must be >= 1, got {self.oversample}"),
-            (self.max_retries >= 0, f"max_retries must be >= 0, got {self.max_retries}"),
             (
-                self.retry_oversample >= 1,
-                f"retry_oversample must be >= 1, got {self.retry_oversample}",
+                self.crossover_rounds >= 1,
+                f"crossover_rounds must be >= 1, got {self.crossover_rounds}",
             ),
             (
                 self.max_init_retries >= 0,
@@ -341,19 +340,18 @@ def _evaluate(fitness_fn: FitnessFn, x: jax.Array) -> tuple[jax.Array, jax.Array
     return jnp.where(feasible, fitness, jnp.inf), feasible
 
 
-def _draw_until_full(round_keys, draw, items, item_fitness, retry_draw=None):
+def _draw_until_full(round_keys, draw, items, item_fitness):
     """Fill ``items`` (S, ...) with the first accepted candidates of up to one draw per key.
 
     ``round_keys``: (max_rounds,) keys. ``draw(key) -> (candidates (M, ...), fitness (M, ...),
-    accepted (M,))`` makes the first round, ``retry_draw`` (same signature, any M; default
-    ``draw``) the others. Slots never filled keep their initial content. Returns
+    accepted (M,))``. Slots never filled keep their initial content. Returns
     ``(items, item_fitness, filled, rounds)``.
     """
     slots, max_rounds = items.shape[0], round_keys.shape[0]
 
-    def one_round(make, carry):
+    def one_round(carry):
         rounds, filled, items, item_fitness = carry
-        candidates, fitness, accepted = make(round_keys[rounds])
+        candidates, fitness, accepted = draw(round_keys[rounds])
         slot = jnp.where(accepted, filled + jnp.cumsum(accepted) - 1, slots)
         items = items.at[slot].set(candidates, mode="drop")
         item_fitness = item_fitness.at[slot].set(fitness, mode="drop")
@@ -365,12 +363,8 @@ def _draw_until_full(round_keys, draw, items, item_fitness, retry_draw=None):
         return (filled < slots) & (rounds < max_rounds)
 
     zero = jnp.zeros((), jnp.int32)
-    start = (zero, zero, items, item_fitness)
-    if retry_draw is not None:  # the first round is its own copy of the fitness program
-        start = one_round(draw, start)
-    # With no retry_draw the loop makes the first round too (filled = 0 < slots): one copy.
     rounds, filled, items, item_fitness = jax.lax.while_loop(
-        unfinished, partial(one_round, retry_draw or draw), start
+        unfinished, one_round, (zero, zero, items, item_fitness)
     )
     return items, item_fitness, filled, rounds
 
@@ -434,87 +428,118 @@ def init(
     )
 
 
-def _crossover(round_keys, parents, parent_fitness, fitness_fn, space: _Space, config: GAConfig):
-    """Children of random pairs of distinct parents, both feasible (lines 011–015).
-
-    ``round_keys``: (max_retries + 1,) keys, one per round of candidate pairs.
-    Returns ``(children (C, D), fitness (C,), rounds)``; unfilled pairs keep parents.
-    """
+def _pairs(key, parents, space: _Space, config: GAConfig) -> jax.Array:
+    """One crossover round's candidates: ``n_children // 2`` random pairs of distinct parents,
+    blended with probability ``p_crossover`` (else copies; lines 011–012). Shape: (P, 2, D)."""
     n_parents, n_genes = parents.shape
     n_pairs = config.n_children // 2
-
-    def draw(pairs_per_round, k):
-        u = jax.random.uniform(k, (pairs_per_round, 3 + 2 * n_genes), parents.dtype)
-        first = jnp.minimum(jnp.floor(u[:, 0] * n_parents).astype(jnp.int32), n_parents - 1)
-        shift = 1 + jnp.minimum(
-            jnp.floor(u[:, 1] * (n_parents - 1)).astype(jnp.int32), n_parents - 2
-        )
-        second = (first + shift) % n_parents
-        crossed = u[:, 2] < config.p_crossover
-        a, b = parents[first], parents[second]
-        blended = jax.vmap(_blend, in_axes=(0, 0, 0, None, None))(
-            a, b, u[:, 3:].reshape(pairs_per_round, 2, n_genes), space, config.blend_alpha
-        )
-        children = jnp.where(crossed[:, None, None], blended, jnp.stack([a, b], axis=1))
-        fitness, feasible = _evaluate(fitness_fn, children.reshape(2 * pairs_per_round, -1))
-        feasible = feasible.reshape(pairs_per_round, 2)
-        return children, fitness.reshape(pairs_per_round, 2), feasible[:, 0] & feasible[:, 1]
-
-    fallback = jnp.resize(jnp.arange(n_parents), (n_pairs, 2))
-    children, fitness, _, rounds = _draw_until_full(
-        round_keys, partial(draw, config.oversample * n_pairs), parents[fallback],
-        parent_fitness[fallback], retry_draw=partial(draw, config.retry_oversample * n_pairs)
+    u = jax.random.uniform(key, (n_pairs, 3 + 2 * n_genes), parents.dtype)
+    first = jnp.minimum(jnp.floor(u[:, 0] * n_parents).astype(jnp.int32), n_parents - 1)
+    shift = 1 + jnp.minimum(jnp.floor(u[:, 1] * (n_parents - 1)).astype(jnp.int32), n_parents - 2)
+    second = (first + shift) % n_parents
+    crossed = u[:, 2] < config.p_crossover
+    a, b = parents[first], parents[second]
+    blended = jax.vmap(_blend, in_axes=(0, 0, 0, None, None))(
+        a, b, u[:, 3:].reshape(n_pairs, 2, n_genes), space, config.blend_alpha
     )
-    return children.reshape(config.n_children, -1), fitness.reshape(-1), rounds
+    return jnp.where(crossed[:, None, None], blended, jnp.stack([a, b], axis=1))
 
 
-def _mutate(keys, population, fitness, fitness_fn, space: _Space, config: GAConfig, p_mutation):
-    """Multi-scale Gaussian mutation of the non-elites, kept only if feasible (lines 017–020).
+def _mutants(keys, others, space: _Space, config: GAConfig, p_mutation):
+    """Multi-scale Gaussian mutants of the non-elites (lines 017–018).
 
-    ``keys``: (2,) keys. Shapes: population (N, D), fitness (N,); returns both updated.
-    ``p_mutation``: the probability that a non-elite is mutated (traced scalar).
+    ``keys``: (2,) keys; ``others``: (N - n_elite, D); ``p_mutation``: the probability that one
+    is mutated (traced scalar). Returns (mutants (N - n_elite, D), picked (N - n_elite,)).
     """
-    others = population[config.n_elite :]
     k_uniform, k_noise = keys
     u = jax.random.uniform(k_uniform, (others.shape[0], 2), others.dtype)
-    picked = u[:, 0] < p_mutation
     log_min, log_max = np.log(config.mutation_scale_min), np.log(config.mutation_scale_max)
     scale = jnp.exp(log_min + u[:, 1:] * (log_max - log_min))
     noise = jax.random.normal(k_noise, others.shape, others.dtype)
-    mutants = _into_box(others + scale * space.width * noise, space)
-    mutant_fitness, feasible = _evaluate(fitness_fn, mutants)
-    kept = picked & feasible
-    others = jnp.where(kept[:, None], mutants, others)
-    other_fitness = jnp.where(kept, mutant_fitness, fitness[config.n_elite :])
-    return (
-        jnp.concatenate([population[: config.n_elite], others]),
-        jnp.concatenate([fitness[: config.n_elite], other_fitness]),
-    )
+    return _into_box(others + scale * space.width * noise, space), u[:, 0] < p_mutation
+
+
+class _Rounds(NamedTuple):
+    """The carry of a generation's rounds (see `_generation`)."""
+
+    rounds: jax.Array  # crossover rounds drawn
+    filled: jax.Array  # accepted pairs
+    children: jax.Array  # (P, 2, D), unfilled pairs keep parents
+    child_fitness: jax.Array  # (P, 2)
+    population: jax.Array  # (N, D), after the mutation round
+    fitness: jax.Array  # (N,)
+    mutated: jax.Array  # the mutation round is done
 
 
 def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GAConfig) -> GAState:
-    """One generation (lines 007–020) and the stop test; no check of ``state.done``."""
-    n = config.pop_size
-    keys = jax.random.split(jax.random.fold_in(state.key, state.generation), config.max_retries + 3)
-    mutation_keys, crossover_keys = keys[:2], keys[2:]
-    children, child_fitness, rounds = _crossover(
-        crossover_keys,
-        state.population[: config.n_parents],
-        state.fitness[: config.n_parents],
-        fitness_fn,
-        space,
-        config,
-    )
-    population, fitness = _sorted(
-        jnp.concatenate([state.population[: config.n_elite], children]),
-        jnp.concatenate([state.fitness[: config.n_elite], child_fitness]),
-        n,
-    )
-    if config.n_elite < n:
-        population, fitness = _mutate(
-            mutation_keys, population, fitness, fitness_fn, space, config, state.p_mutation
+    """One generation (lines 007–020) and the stop test; no check of ``state.done``.
+
+    One ``while_loop`` of rounds, each one fitness call of ``n_children`` rows (a single copy
+    of ``fitness_fn`` in the compiled program): crossover rounds until every pair is accepted
+    (at most ``crossover_rounds``), then one round for the mutants (padded).
+    """
+    n, n_elite, rows = config.pop_size, config.n_elite, config.n_children
+    n_pairs, mutating = rows // 2, config.n_elite < config.pop_size
+    keys = jax.random.split(jax.random.fold_in(state.key, state.generation), 3)
+    crossover_key, mutation_keys = keys[0], keys[1:]
+    parents = state.population[: config.n_parents]
+    fallback = jnp.resize(jnp.arange(config.n_parents), (n_pairs, 2))
+
+    def merged(children, child_fitness):  # line 016: elites and children, the N best
+        return _sorted(
+            jnp.concatenate([state.population[:n_elite], children.reshape(rows, -1)]),
+            jnp.concatenate([state.fitness[:n_elite], child_fitness.reshape(rows)]),
+            n,
         )
-        population, fitness = _sorted(population, fitness, n)
+
+    def crossing(c: _Rounds):
+        return (c.filled < n_pairs) & (c.rounds < config.crossover_rounds)
+
+    def unfinished(c: _Rounds):
+        return crossing(c) | (mutating & ~c.mutated)
+
+    def one_round(c: _Rounds) -> _Rounds:
+        cross = crossing(c)
+        pairs = _pairs(jax.random.fold_in(crossover_key, c.rounds), parents, space, config)
+        population, fitness = merged(c.children, c.child_fitness)
+        mutants, picked = _mutants(mutation_keys, population[n_elite:], space, config,
+                                   state.p_mutation)
+        padded = jnp.concatenate([mutants, population[: rows - mutants.shape[0]]])
+        candidate_fitness, feasible = _evaluate(
+            fitness_fn, jnp.where(cross, pairs.reshape(rows, -1), padded)
+        )
+        # crossover (line 013): a pair is accepted when both children are feasible
+        accepted = cross & feasible.reshape(n_pairs, 2).all(axis=1)
+        slot = jnp.where(accepted, c.filled + jnp.cumsum(accepted) - 1, n_pairs)
+        children = c.children.at[slot].set(pairs, mode="drop")
+        child_fitness = c.child_fitness.at[slot].set(candidate_fitness.reshape(n_pairs, 2),
+                                                     mode="drop")
+        # mutation (lines 019–020): a mutant is kept only if feasible
+        kept = ~cross & picked & feasible[: mutants.shape[0]]
+        others = jnp.where(kept[:, None], mutants, population[n_elite:])
+        other_fitness = jnp.where(kept, candidate_fitness[: mutants.shape[0]], fitness[n_elite:])
+        return _Rounds(
+            rounds=c.rounds + cross,
+            filled=jnp.minimum(c.filled + jnp.sum(accepted, dtype=jnp.int32), n_pairs),
+            children=children,
+            child_fitness=child_fitness,
+            population=jnp.where(
+                cross, c.population, jnp.concatenate([population[:n_elite], others])
+            ),
+            fitness=jnp.where(
+                cross, c.fitness, jnp.concatenate([fitness[:n_elite], other_fitness])
+            ),
+            mutated=c.mutated | ~cross,
+        )
+
+    zero = jnp.zeros((), jnp.int32)
+    c = jax.lax.while_loop(unfinished, one_round, _Rounds(
+        zero, zero, parents[fallback], state.fitness[: config.n_parents][fallback],
+        state.population, state.fitness, jnp.zeros((), bool)))
+    if mutating:
+        population, fitness = _sorted(c.population, c.fitness, n)
+    else:
+        population, fitness = merged(c.children, c.child_fitness)
 
     generation = state.generation + 1
     best = fitness[0]
@@ -527,15 +552,13 @@ def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GA
         converged = (generation >= window) & (past - best <= config.stable_rtol * jnp.abs(past))
     else:
         converged = jnp.zeros((), bool)
-    retry = config.retry_oversample
-    crossover_rows = (config.oversample + (rounds - 1) * retry) * config.n_children
     return dataclasses.replace(
         state,
         population=population,
         fitness=fitness,
         generation=generation,
-        evaluations=state.evaluations + crossover_rows + (n - config.n_elite),
-        retries=state.retries + rounds - 1,
+        evaluations=state.evaluations + (c.rounds + mutating) * rows,
+        retries=state.retries + c.rounds - 1,
         history=history,
         converged=converged,
         done=converged | (generation >= config.max_generations),

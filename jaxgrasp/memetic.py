@@ -214,8 +214,4 @@ def synthesize_memetic(problem, keys: jax.Array, config: ga.GAConfig | None = No
     """
     res, grad_evaluations = _run_many(problem, keys, config or ga.GAConfig.paper(),
                                       memetic or MemeticConfig(), batched_problem)
-    if batched_problem:
-        evaluation = synthesis._evaluate_each(problem, res.best_x)
-    else:
-        evaluation = synthesis._best_evaluation(problem, res.best_x)
-    return MemeticSynthesis(synthesis._result(problem, res, evaluation), grad_evaluations)
+    return MemeticSynthesis(synthesis._result(res, problem, batched_problem), grad_evaluations)

@@ -15,7 +15,8 @@ from jaxgrasp import fitness, ga
 class Synthesis(NamedTuple):
     """The outcome of one synthesis (a leading (R,) axis from `synthesize_many`).
 
-    chromosome: Shape (7,), the best grasp. evaluation: its `fitness.Evaluation`.
+    chromosome: Shape (7,), the best grasp, verified (`verified_best`). evaluation: its
+      `fitness.Evaluation`.
     history: Shape (G_max,), best fitness per generation. generations, evaluations: ints.
     population: Shape (N_pop, 7), sorted by fitness. population_fitness: Shape (N_pop,).
     initial_population, initial_fitness: the same of the feasible initial population.
@@ -67,9 +68,36 @@ def advance(problem, state: ga.GAState, config: ga.GAConfig, n_generations: int)
     )
 
 
-def _result(problem, res: ga.GAResult, evaluation) -> Synthesis:
+def verified_best(problem, population: jnp.ndarray, batched_problem: bool = False):
+    """Each run's best grasp, verified by a full evaluation.
+
+    The first of the run's final population (sorted by the GA's fitness) that the full
+    evaluation finds feasible; the GA's best when none is. A grasp on a constraint's boundary
+    (the GA's optima often are: force closure, a joint limit) can change verdict between two
+    compiled programs (another batch shape or fusion rounds differently), so the GA's best alone
+    may be reported infeasible. population: (N, 7), or (R, N, 7) with `problem` batched (R, ...)
+    when `batched_problem`. Returns (chromosome (7,) or (R, 7), its `Evaluation`).
+    """
+    runs = population.reshape((-1,) + population.shape[-2:])
+    if batched_problem:
+        ev = _evaluate_runs(problem, runs)
+    else:
+        ev = jax.tree.map(lambda x: x.reshape(runs.shape[:2] + x.shape[1:]),
+                          fitness.evaluate(problem, runs.reshape(-1, 7)))
+    pick = jnp.argmax(ev.feasible, axis=1)  # the first feasible one (0 when none is)
+
+    def take(x):
+        index = pick.reshape((-1, 1) + (1,) * (x.ndim - 2))
+        chosen = jnp.take_along_axis(x, index, axis=1)[:, 0]
+        return chosen if population.ndim == 3 else chosen[0]
+
+    return take(runs), jax.tree.map(take, ev)
+
+
+def _result(res: ga.GAResult, problem, batched_problem: bool = False) -> Synthesis:
+    best, evaluation = verified_best(problem, res.population, batched_problem)
     return Synthesis(
-        chromosome=res.best_x,
+        chromosome=best,
         evaluation=evaluation,
         history=res.history,
         generations=res.generations,
@@ -82,16 +110,9 @@ def _result(problem, res: ga.GAResult, evaluation) -> Synthesis:
     )
 
 
-def _best_evaluation(problem, best):
-    """Full evaluations of the best chromosomes (Shape (7,) or (R, 7)), host-chunked."""
-    ev = fitness.evaluate(problem, best.reshape(-1, 7))
-    return ev if best.ndim == 2 else jax.tree.map(lambda x: x[0], ev)
-
-
 def finish(problem, state: ga.GAState) -> Synthesis:
     """Package a GA state as a `Synthesis`, with the best grasp evaluated in full."""
-    res = ga.result(state)
-    return _result(problem, res, _best_evaluation(problem, res.best_x))
+    return _result(ga.result(state), problem)
 
 
 def _run(problem, key, config) -> ga.GAResult:
@@ -103,8 +124,7 @@ _run_jit = jax.jit(_run, static_argnames="config")
 
 def synthesize(problem, key: jax.Array, config: ga.GAConfig | None = None) -> Synthesis:
     """Synthesise the best grasp of `problem` with the paper's GA (one compiled call)."""
-    res = _run_jit(problem, key, config or ga.GAConfig.paper())
-    return _result(problem, res, _best_evaluation(problem, res.best_x))
+    return _result(_run_jit(problem, key, config or ga.GAConfig.paper()), problem)
 
 
 @partial(jax.jit, static_argnames=("config", "batched_problem"))
@@ -113,7 +133,8 @@ def _run_many(problem, keys, config, batched_problem):
     return jax.vmap(_run, in_axes=(axes, 0, None))(problem, keys, config)
 
 
-_evaluate_each = jax.jit(jax.vmap(fitness.evaluate_one))
+#: Full evaluations of R runs' populations (R, N, 7), each with its own problem (R, ...).
+_evaluate_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
 
 
 def synthesize_many(
@@ -126,9 +147,7 @@ def synthesize_many(
     of one shape kind then vary per run without recompiling.
     """
     res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem)
-    if batched_problem:
-        return _result(problem, res, _evaluate_each(problem, res.best_x))
-    return _result(problem, res, _best_evaluation(problem, res.best_x))
+    return _result(res, problem, batched_problem)
 
 
 def stack_problems(problems) -> object:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import fitness
+from jaxgrasp import fitness, synthesis
 from jaxgrasp.fitness import REASON_BIT, evaluate
 
 
@@ -78,6 +78,32 @@ def test_reasons_for_bad_chromosomes(cylinder_problem):
     assert int(ev.reasons[1]) & REASON_BIT["centre_outside"]
     assert not np.isnan(np.asarray(ev.t1)).any()
     assert np.all(np.isinf(np.asarray(ev.fitness)[:2]))
+
+
+def test_the_reported_best_is_the_first_grasp_verified_feasible(cylinder_problem):
+    """`synthesis.verified_best` skips a GA best that the full evaluation finds infeasible (a
+    verdict flipped on a constraint's boundary), here an infeasible grasp put first, and keeps
+    the GA's order otherwise."""
+    p = cylinder_problem
+    x = chrom.sample(jax.random.key(5), p.obj.shape, 512, p.gene_lo, p.gene_hi,
+                     p.nominal_angles, p.angle_spread)
+    ev = evaluate(p, x)
+    feasible = np.flatnonzero(np.asarray(ev.feasible))
+    infeasible = np.flatnonzero(~np.asarray(ev.feasible))
+    assert feasible.size >= 2
+    runs = np.stack([x[np.array([infeasible[0], feasible[0], feasible[1]])],
+                     x[np.array([feasible[1], feasible[0], infeasible[0]])],
+                     x[np.array([infeasible[0], infeasible[1], infeasible[2]])]])
+    wanted = np.array([feasible[0], feasible[1], infeasible[0]])
+    for r, want in enumerate(wanted):
+        best, best_ev = synthesis.verified_best(cylinder_problem, jnp.asarray(runs[r]))
+        np.testing.assert_array_equal(np.asarray(best), np.asarray(x[want]))
+        assert bool(best_ev.feasible) == (r < 2)
+        np.testing.assert_allclose(float(best_ev.fitness), float(ev.fitness[want]), rtol=1e-5)
+    problems = synthesis.stack_problems([cylinder_problem] * 3)
+    best, best_ev = synthesis.verified_best(problems, jnp.asarray(runs), batched_problem=True)
+    np.testing.assert_array_equal(np.asarray(best), np.asarray(x[wanted]))
+    np.testing.assert_array_equal(np.asarray(best_ev.feasible), [True, True, False])
 
 
 def test_batch_isolation(cylinder_problem, population):

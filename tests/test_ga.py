@@ -252,14 +252,14 @@ def test_evaluations_count_the_rows_fitness_fn_received_float64_kept():
     assert generations == config.max_generations and retries > 0
     assert int(res.evaluations) == sum(rows)
     per_round = config.oversample * config.pop_size
-    per_retry = config.retry_oversample * config.pop_size
-    mutants = config.pop_size - config.n_elite
-    # Calls of `per_retry` rows are the crossover retries, the others' rounds are full size.
-    crossover_retries = rows.count(per_retry)
-    assert 0 < crossover_retries < retries and per_retry not in (per_round, mutants)
-    init_retries = retries - crossover_retries
-    assert sum(rows) == (per_round * (1 + init_retries + generations)
-                         + per_retry * crossover_retries + mutants * generations)
+    per_generation_round = config.n_children  # crossover rounds and the (padded) mutants
+    assert per_round != per_generation_round
+    assert set(rows) == {per_round, per_generation_round}
+    init_retries = rows.count(per_round) - 1
+    crossover_retries = retries - init_retries
+    assert crossover_retries > 0
+    # each generation: its crossover rounds (one + retries) and one mutation round
+    assert rows.count(per_generation_round) == 2 * generations + crossover_retries
     assert (np.linalg.norm(res.population[:, :3], axis=-1) <= 0.4).all()
 
 
@@ -351,7 +351,7 @@ def test_step_is_one_generation_and_freezes_a_finished_run():
         ({"max_generations": 0}, "max_generations"),
         ({"stable_generations": -1}, "stable_generations"),
         ({"oversample": 0}, "oversample"),
-        ({"retry_oversample": 0}, "retry_oversample"),
+        ({"crossover_rounds": 0}, "crossover_rounds"),
         ({"max_init_retries": -1}, "max_init_retries"),
         ({"mutation_scale_min": 0.0}, "mutation_scale"),
         ({"mutation_scale_min": 0.5, "mutation_scale_max": 0.1}, "mutation_scale"),
