@@ -280,9 +280,13 @@ class _Space:
 
     @property
     def width(self) -> jax.Array:
-        """``hi - lo``, with a degenerate gene (``hi <= lo``) given width 1 to keep maths finite."""
-        w = self.hi - self.lo
-        return jnp.where(w > 0, w, jnp.ones_like(w))
+        return gene_width(self.lo, self.hi)
+
+
+def gene_width(lo, hi) -> jax.Array:
+    """``hi - lo``, with a degenerate gene (``hi <= lo``) given width 1 to keep maths finite."""
+    w = jnp.asarray(hi) - jnp.asarray(lo)
+    return jnp.where(w > 0, w, jnp.ones_like(w))
 
 
 def _space(lo, hi, periodic) -> _Space:

@@ -758,14 +758,13 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     pop_run = np.repeat(np.arange(pop.shape[0]), pop.shape[1])
     pop = pop.reshape(-1, 7)
     run_option = pop_run // config.regrasp_runs
-    width = np.asarray(problem.gene_hi - problem.gene_lo)
-    width = np.where(width > 0, width, 1.0)
+    width = np.asarray(ga.gene_width(problem.gene_lo, problem.gene_hi))
     order = _diverse_candidates(pop, fit, run_option, config.candidates, width)
     if order.size == 0:
-        best = jax.tree.map(lambda x: np.asarray(x)[0], runs.evaluation)
         return (f"the GA found no feasible grasp in {len(runs.evaluations)} runs of "
-                f"{int(np.asarray(runs.evaluations)[0])} draws (the first run's best: "
-                + ", ".join(fitness.reason_names(int(best.reasons))) + ")")
+                f"{int(np.asarray(runs.evaluations)[0])} draws ("
+                + why_infeasible(problems, jax.random.fold_in(key, 1),
+                                 runs.population.shape[1]) + ")")
     order = np.resize(order, config.candidates)  # a fixed K: one compiled search
     option = run_option[order]
     decoded = _decode_candidates(jax.tree.map(lambda x: x[jnp.asarray(pop_run[order])], problems),
@@ -798,6 +797,24 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     new = _Grasp(fingers[k], np.asarray(decoded.points[k]), np.asarray(decoded.normals[k]),
                  q_end[fingers[k]])
     return new, int(options.leaving[option[k]]), q_end, moves
+
+
+def why_infeasible(problems, key: jax.Array, n_draws: int) -> str:
+    """The commonest reasons why fresh GA draws are infeasible, as words with their shares.
+
+    `problems`: batched (R, ...) (`synthesis.stack_problems`); `n_draws` random chromosomes per
+    problem, drawn as the GA's initial population is (the planner passes its population size,
+    so the verification's compiled evaluation serves).
+    """
+    n_runs = np.asarray(problems.gene_lo).shape[0]
+    draws = jax.vmap(lambda k, p: chrom.sample(
+        k, p.obj.shape, n_draws, p.gene_lo, p.gene_hi, p.nominal_angles, p.angle_spread
+    ))(jax.random.split(key, n_runs), problems)
+    reasons = np.asarray(synthesis.evaluate_runs(problems, draws).reasons).reshape(-1)
+    shares = sorted(((np.count_nonzero(reasons & bit) / reasons.size, name)
+                     for name, bit in fitness.REASON_BIT.items()), reverse=True)
+    words = [f"{name} {100 * share:.0f} %" for share, name in shares[:3] if share > 0]
+    return f"of {reasons.size} fresh draws: " + (", ".join(words) or "none infeasible")
 
 
 #: Two candidates of one regrasp option differ when some gene differs by at least this

@@ -80,7 +80,7 @@ def verified_best(problem, population: jnp.ndarray, batched_problem: bool = Fals
     """
     runs = population.reshape((-1,) + population.shape[-2:])
     if batched_problem:
-        ev = _evaluate_runs(problem, runs)
+        ev = evaluate_runs(problem, runs)
     else:
         ev = jax.tree.map(lambda x: x.reshape(runs.shape[:2] + x.shape[1:]),
                           fitness.evaluate(problem, runs.reshape(-1, 7)))
@@ -133,8 +133,8 @@ def _run_many(problem, keys, config, batched_problem):
     return jax.vmap(_run, in_axes=(axes, 0, None))(problem, keys, config)
 
 
-#: Full evaluations of R runs' populations (R, N, 7), each with its own problem (R, ...).
-_evaluate_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
+#: Full evaluations of chromosomes (R, N, 7), row r by its own problem (batched (R, ...)).
+evaluate_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
 
 
 def synthesize_many(

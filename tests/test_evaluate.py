@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import fitness, synthesis
+from jaxgrasp import fitness, gaiting, synthesis
 from jaxgrasp.fitness import REASON_BIT, evaluate
 
 
@@ -104,6 +104,19 @@ def test_the_reported_best_is_the_first_grasp_verified_feasible(cylinder_problem
     best, best_ev = synthesis.verified_best(problems, jnp.asarray(runs), batched_problem=True)
     np.testing.assert_array_equal(np.asarray(best), np.asarray(x[wanted]))
     np.testing.assert_array_equal(np.asarray(best_ev.feasible), [True, True, False])
+
+
+def test_why_infeasible_gives_the_shares_of_fresh_draws(cylinder_problem):
+    """A regrasp with no feasible grasp says why: the commonest reasons among fresh draws of
+    each problem (here two with the object out of reach; the shapes of the test above)."""
+    p = cylinder_problem
+    far = gaiting.at_pose(p, p.obj.pos + np.array([0.0, 0.0, 0.5], np.float32), p.obj.quat)
+    problems = synthesis.stack_problems([far, far, p])
+    message = gaiting.why_infeasible(problems, jax.random.key(0), 3)
+    assert message.startswith("of 9 fresh draws: "), message
+    shares = {word.split()[0]: float(word.split()[1])
+              for word in message.split(": ")[1].split(", ")}
+    assert len(shares) <= 3 and shares.get("ik_failed", 0) >= 200 / 3 - 0.5, message
 
 
 def test_batch_isolation(cylinder_problem, population):
