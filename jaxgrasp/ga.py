@@ -344,6 +344,16 @@ def _evaluate(fitness_fn: FitnessFn, x: jax.Array) -> tuple[jax.Array, jax.Array
     return jnp.where(feasible, fitness, jnp.inf), feasible
 
 
+def _fill(items, item_fitness, filled, candidates, fitness, accepted):
+    """Put the accepted candidates (M, ...) into the next free slots of ``items`` (S, ...) and
+    ``item_fitness``; candidates beyond the last slot are dropped. Returns all three updated."""
+    slots = items.shape[0]
+    slot = jnp.where(accepted, filled + jnp.cumsum(accepted) - 1, slots)
+    items = items.at[slot].set(candidates, mode="drop")
+    item_fitness = item_fitness.at[slot].set(fitness, mode="drop")
+    return items, item_fitness, jnp.minimum(filled + jnp.sum(accepted, dtype=jnp.int32), slots)
+
+
 def _draw_until_full(round_keys, draw, items, item_fitness):
     """Fill ``items`` (S, ...) with the first accepted candidates of up to one draw per key.
 
@@ -355,11 +365,8 @@ def _draw_until_full(round_keys, draw, items, item_fitness):
 
     def one_round(carry):
         rounds, filled, items, item_fitness = carry
-        candidates, fitness, accepted = draw(round_keys[rounds])
-        slot = jnp.where(accepted, filled + jnp.cumsum(accepted) - 1, slots)
-        items = items.at[slot].set(candidates, mode="drop")
-        item_fitness = item_fitness.at[slot].set(fitness, mode="drop")
-        filled = jnp.minimum(filled + jnp.sum(accepted, dtype=jnp.int32), slots)
+        items, item_fitness, filled = _fill(items, item_fitness, filled,
+                                            *draw(round_keys[rounds]))
         return rounds + 1, filled, items, item_fitness
 
     def unfinished(carry):
@@ -514,17 +521,15 @@ def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GA
         )
         # crossover (line 013): a pair is accepted when both children are feasible
         accepted = cross & feasible.reshape(n_pairs, 2).all(axis=1)
-        slot = jnp.where(accepted, c.filled + jnp.cumsum(accepted) - 1, n_pairs)
-        children = c.children.at[slot].set(pairs, mode="drop")
-        child_fitness = c.child_fitness.at[slot].set(candidate_fitness.reshape(n_pairs, 2),
-                                                     mode="drop")
+        children, child_fitness, filled = _fill(c.children, c.child_fitness, c.filled, pairs,
+                                                candidate_fitness.reshape(n_pairs, 2), accepted)
         # mutation (lines 019–020): a mutant is kept only if feasible
         kept = ~cross & picked & feasible[: mutants.shape[0]]
         others = jnp.where(kept[:, None], mutants, population[n_elite:])
         other_fitness = jnp.where(kept, candidate_fitness[: mutants.shape[0]], fitness[n_elite:])
         return _Rounds(
             rounds=c.rounds + cross,
-            filled=jnp.minimum(c.filled + jnp.sum(accepted, dtype=jnp.int32), n_pairs),
+            filled=filled,
             children=children,
             child_fitness=child_fitness,
             population=jnp.where(
