@@ -107,7 +107,7 @@ class PlannerConfig:
     max_in_place: int = 2
     min_closure_margin: float = 0.01
     retreat_steps: int = 4
-    max_retreats: int = 3
+    max_retreats: int = 6
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=200)

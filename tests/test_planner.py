@@ -7,6 +7,7 @@ the object pose, its joints are checked against the MJCF ranges, and every holdi
 re-checked for force closure with the qhull Ferrari–Canny reference.
 """
 
+import dataclasses
 from functools import partial
 
 import jax
@@ -31,10 +32,12 @@ def rotation_plan(lms, cylinder_problem, small_planner):
                         small_planner)
 
 
+@pytest.mark.parametrize("max_retreats", [3, 30])
 def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, small_planner,
-                                                        monkeypatch):
+                                                        monkeypatch, max_retreats):
     """With every regrasp failing, the planner tries at the limit, then `max_retreats` times
-    `retreat_steps` steps earlier, and the plan ends at the furthest tracked pose."""
+    `retreat_steps` steps earlier (fewer when the track runs out first: never before its
+    start), and the plan ends at the furthest tracked pose."""
     tried = []
 
     def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
@@ -42,17 +45,18 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, s
         return "none (test)"
 
     monkeypatch.setattr(gaiting, "_regrasp", no_regrasp)
+    config = dataclasses.replace(small_planner, max_retreats=max_retreats)
     task = _rotation(cylinder_problem, 120)
-    plan = gaiting.plan(lms, cylinder_problem, task, jax.random.key(0), small_planner)
+    plan = gaiting.plan(lms, cylinder_problem, task, jax.random.key(0), config)
     s = plan.summary
     assert len(s.limits) == 1 and "none (test)" in s.failure, s.failure
-    assert len(tried) == small_planner.max_retreats + 1
     amps, _, quats = gaiting.task_poses(task, cylinder_problem.obj.pos, cylinder_problem.obj.quat)
     angles = [np.degrees(amps[np.argmin(np.abs(quats - q).sum(axis=1))]) for q in tried]
     limit = np.degrees(s.limits[0].amplitude)
+    room = int((limit - 2) // 2) // config.retreat_steps  # retreats the track leaves room for
+    assert len(tried) == min(max_retreats, room) + 1
     np.testing.assert_allclose(np.diff([limit - 2] + angles),
-                               [0] + [-2 * small_planner.retreat_steps] * len(angles[1:]),
-                               atol=1e-3)
+                               [0] + [-2 * config.retreat_steps] * len(angles[1:]), atol=1e-3)
     assert plan.steps[-1].kind == "track"
     assert np.degrees(plan.steps[-1].amplitude) == pytest.approx(angles[0], abs=1e-3)
     assert np.degrees(s.amplitude_reached) == pytest.approx(angles[0], abs=1e-3)
