@@ -175,22 +175,9 @@ def clearances(problem, q_full: jnp.ndarray, touching: jnp.ndarray):
                               touching)
 
 
-def capsule_clearances(problem, caps: hand.Capsules, touching: jnp.ndarray, fingers=None):
-    """`clearances` of a posture's capsules (`hand.link_capsules`).
-
-    `fingers` (Shape (M,) int, all touching): the only fingers not at `problem.q_rest`. The
-    object clearances of the palm and of the other fingers then come from the hand at rest,
-    which is the same for a whole population (computed once under `vmap`), and only these
-    fingers' moving links are searched per grasp (their tips are exempt).
-    """
-    if fingers is None:
-        to_obj = collision.object_clearances(problem.obj, caps.p0, caps.p1, caps.radius)
-    else:
-        rest = hand.link_capsules(problem.kin, problem.q_rest.reshape(-1))
-        to_obj = collision.object_clearances(problem.obj, rest.p0, rest.p1, rest.radius)
-        moving = problem.kin.cap_moving[fingers].reshape(-1)
-        to_obj = to_obj.at[moving].set(collision.object_clearances(
-            problem.obj, caps.p0[moving], caps.p1[moving], caps.radius[moving]))
+def capsule_clearances(problem, caps: hand.Capsules, touching: jnp.ndarray):
+    """`clearances` of a posture's capsules (`hand.link_capsules`)."""
+    to_obj = collision.object_clearances(problem.obj, caps.p0, caps.p1, caps.radius)
     palm = caps.finger_of < 0
     at_contact = jnp.where(palm, False, touching[caps.finger_of])
     distal = at_contact & (caps.link == problem.kin.n_joints - 1)
@@ -243,7 +230,7 @@ def evaluate_contacts(
     touching = jnp.zeros(q_full.shape[0], bool).at[problem.free_finger].set(
         problem.free_touching).at[fingers].set(True)
     caps = hand.link_capsules(problem.kin, q_full.reshape(-1))
-    obj_gap, finger_gap, palm_gap = capsule_clearances(problem, caps, touching, fingers)
+    obj_gap, finger_gap, palm_gap = capsule_clearances(problem, caps, touching)
     bits |= flag("collision_object", obj_gap < problem.margin)
     bits |= flag("collision_fingers", finger_gap < problem.margin)
     bits |= flag("collision_palm", palm_gap < problem.margin)

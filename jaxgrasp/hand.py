@@ -65,7 +65,6 @@ GRASP_CENTRE_SITE = "grasp_centre"
         "cap_finger",
         "cap_link",
         "cap_is_tip",
-        "cap_moving",
     ],
     meta_fields=["n_fingers", "n_joints"],
 )
@@ -102,10 +101,6 @@ class FingerChains:
     """Link of each capsule within its finger, -1 for fixed (palm / finger base). Shape: (K,)."""
     cap_is_tip: np.ndarray
     """True for the fingertip spheres. Shape: (K,)."""
-    cap_moving: np.ndarray
-    """Each finger's capsules that move with its joints, its fingertip sphere excluded; rows
-    shorter than the longest repeat their first entry (the tip for a finger without other
-    moving capsules). Shape: (F, L) int."""
     n_fingers: int
     n_joints: int
 
@@ -598,20 +593,9 @@ def _build_chains(
         cap_finger=finger.astype(np.int32),
         cap_link=link.astype(np.int32),
         cap_is_tip=tip.astype(bool),
-        cap_moving=_moving_capsules(finger, link, tip.astype(bool), n_f),
         n_fingers=n_f,
         n_joints=n_j,
     )
-
-
-def _moving_capsules(finger: np.ndarray, link: np.ndarray, tip: np.ndarray, n_f: int):
-    """`FingerChains.cap_moving` from the capsules' finger, link and tip flags."""
-    rows = []
-    for f in range(n_f):
-        mine = np.flatnonzero((finger == f) & (link >= 0) & ~tip)
-        rows.append(mine if mine.size else np.flatnonzero((finger == f) & tip))
-    width = max(len(r) for r in rows)
-    return np.stack([np.pad(r, (0, width - len(r)), mode="edge") for r in rows]).astype(np.int32)
 
 
 def _validate(m: mujoco.MjModel, fingers: list[_Finger]) -> None:

@@ -67,21 +67,6 @@ def test_feasible_grasps_touch_at_contacts(lms, cylinder_problem, population):
         np.testing.assert_allclose(tips, expected, atol=1e-4)
 
 
-def test_clearances_searched_only_for_the_grasping_fingers_match_the_full_search(
-        cylinder_problem, population):
-    """The evaluator searches the object clearance only for the grasping fingers' links (the
-    palm and the free finger at rest are shared by the population): the same smallest
-    clearance as searching every capsule of the posture."""
-    p = cylinder_problem
-    _, ev = population
-    touching = jnp.zeros(p.q_rest.shape[0], bool).at[p.fingers].set(True)
-    full = jax.jit(jax.vmap(lambda q: jnp.min(jnp.stack(
-        fitness.clearances(p, q.reshape(p.q_rest.shape), touching)))))(ev.q_full)
-    clear = np.asarray(full) >= float(p.margin)
-    assert 20 < clear.sum() < clear.size - 20  # colliding and clear postures both
-    np.testing.assert_allclose(np.asarray(ev.min_clearance), np.asarray(full), atol=1e-6)
-
-
 def test_reasons_for_bad_chromosomes(cylinder_problem):
     p = cylinder_problem
     centre = np.asarray(0.5 * (p.gene_lo + p.gene_hi))
