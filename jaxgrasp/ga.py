@@ -672,10 +672,8 @@ def evolve_many(
     The while_loops run until the slowest run stops; finished runs are frozen, so run ``r``
     follows ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone. The device computes
     every round for every run (masked), while ``evaluations`` counts a run's own rows only: a
-    crossover retry in any run costs the whole batch a round of ``retry_oversample * N`` rows
-    (with 10,000 cylinder runs, some run retries in nearly every generation; hence the small
-    default retry round). ``max_retries = 0`` removes the retry rounds (a short round then
-    keeps parents, as after the last retry).
+    generation costs the whole batch the crossover rounds of its slowest run (with 10,000
+    cylinder runs, some run needs a second round in nearly every generation).
 
     Args:
       keys: one key per run (see ``run_keys``). Shape: (R,) typed keys or (R, 2) raw keys.
