@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -162,11 +163,22 @@ def synth(args) -> int:
     return 0
 
 
+def planner_config(args):
+    """The `PlannerConfig` of `jaxgrasp plan`'s options (validated)."""
+    from jaxgrasp import gaiting
+
+    config = gaiting.PlannerConfig(lookahead=args.lookahead)
+    if args.max_retreats is not None:
+        config = dataclasses.replace(config, max_retreats=args.max_retreats)
+    return config
+
+
 def plan(args) -> int:
     import jax
 
     from jaxgrasp import gaiting
 
+    config = planner_config(args)  # checked before the hand and problem are built
     h = load_hand_arg(args)
     obj = build_object(args, h)
     problem = build_problem(args, h, obj)
@@ -177,7 +189,6 @@ def plan(args) -> int:
     else:
         step = args.step if args.step is not None else 1e-3
         task = gaiting.translation_task(args.direction, args.distance, step)
-    config = gaiting.PlannerConfig(lookahead=args.lookahead)
     logging.basicConfig(format="plan %(message)s", stream=sys.stderr)
     logging.getLogger(gaiting.__name__).setLevel(logging.INFO)
     result = gaiting.plan(h, problem, task, jax.random.key(args.seed), config)

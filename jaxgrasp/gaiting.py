@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import numbers
 import time
 from functools import partial
 from typing import NamedTuple
@@ -52,6 +53,7 @@ import numpy as np
 
 from jaxgrasp import chromosome as chrom
 from jaxgrasp import fitness, ga, ik, objects, records, synthesis
+from jaxgrasp.errors import ParameterError
 from jaxgrasp.geometry import axis_angle_quat, quat_mul, quat_to_mat
 from jaxgrasp.hand import finger_tip
 from jaxgrasp.plan import (
@@ -112,6 +114,20 @@ class PlannerConfig:
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=200)
     )
+
+    def __post_init__(self):
+        at_least = {"regrasp_runs": 1, "candidates": 1, "path_samples": 1, "reach_stride": 1,
+                    "max_regrasps": 0, "max_in_place": 0, "retreat_steps": 1,
+                    "max_retreats": 0, "window": 1}
+        for name, least in at_least.items():
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Integral) and value >= least):
+                raise ParameterError(f"PlannerConfig: {name} must be an integer >= {least}, "
+                                     f"got {value!r}")
+        for name in ("lift_height", "reach_weight", "min_closure_margin"):
+            if not getattr(self, name) >= 0:  # also rejects NaN
+                raise ParameterError(f"PlannerConfig: {name} must be >= 0, got "
+                                     f"{getattr(self, name)!r}")
 
 
 # --------------------------------------------------------------------------------------------

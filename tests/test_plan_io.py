@@ -5,11 +5,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import signal
 
 import numpy as np
 import pytest
 
+from jaxgrasp import cli, commands
 from jaxgrasp.errors import JaxgraspError, ParameterError
+from jaxgrasp.gaiting import PlannerConfig
 from jaxgrasp.plan import Limit, Plan, Rotate, Step, Summary, Task, Translate, make_summary
 
 FINGERS = ("thumb", "index", "middle", "ring")
@@ -168,6 +171,30 @@ def test_bad_input_raises_a_one_line_parameter_error(make):
     with pytest.raises(ParameterError) as e:
         make()
     assert isinstance(e.value, JaxgraspError) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("field, value", [("max_retreats", -1), ("window", 0),
+                                          ("regrasp_runs", 1.5), ("lift_height", math.nan),
+                                          ("reach_weight", -1.0)])
+def test_planner_config_rejects_out_of_range_values(field, value):
+    with pytest.raises(ParameterError, match=field) as e:
+        PlannerConfig(**{field: value})
+    assert "\n" not in str(e.value)
+
+
+def test_plan_command_max_retreats_reaches_the_planner_and_is_checked_first(capsys):
+    parse = lambda *argv: cli.build_parser().parse_args(["plan", *argv])
+    assert commands.planner_config(parse()).max_retreats == PlannerConfig().max_retreats
+    config = commands.planner_config(parse("--max-retreats", "2", "--no-lookahead"))
+    assert config.max_retreats == 2 and not config.lookahead
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:  # rejected before any hand is loaded: a missing hand file is never opened
+        assert cli.main(["plan", "--hand", "/nonexistent.xml", "--max-retreats", "-1"]) == 2
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxgrasp: error:") and "max_retreats" in err and "\n" not in err
 
 
 def test_load_rejects_a_missing_file_or_one_that_is_not_json(tmp_path):
