@@ -41,10 +41,31 @@ SEGMENT_ITERATIONS = 40
 
 
 def _shape_dataclass(cls):
-    """Freeze `cls` as a dataclass and register all its fields as array (traced) leaves."""
+    """Freeze `cls` as a dataclass and register all its fields as array (traced) leaves.
+
+    The class is the node's auxiliary data (`register_pytree_with_keys`), not
+    `register_dataclass`: with jax 0.10 the treedefs of two such dataclasses with the same
+    fields compare equal (Cylinder and Capsule, Box and Ellipsoid), and a jitted function
+    then at times ran one shape's compiled program for the other (CI: an ellipsoid's rays
+    cast as the box's).
+    """
     cls = dataclasses.dataclass(frozen=True)(cls)
-    fields = [f.name for f in dataclasses.fields(cls)]
-    return jax.tree_util.register_dataclass(cls, data_fields=fields, meta_fields=[])
+    fields = tuple(f.name for f in dataclasses.fields(cls))
+
+    def unflatten(_, leaves):
+        shape = object.__new__(cls)
+        for name, leaf in zip(fields, leaves, strict=True):
+            object.__setattr__(shape, name, leaf)
+        return shape
+
+    jax.tree_util.register_pytree_with_keys(
+        cls,
+        lambda shape: (tuple((jax.tree_util.GetAttrKey(f), getattr(shape, f)) for f in fields),
+                       cls),
+        unflatten,
+        lambda shape: (tuple(getattr(shape, f) for f in fields), cls),
+    )
+    return cls
 
 
 # ----------------------------------------------------------------------------- safe maths

@@ -43,6 +43,20 @@ def chunked(fn):
     return run
 
 
+def test_shapes_with_the_same_fields_have_distinct_treedefs():
+    """Cylinder / Capsule and Box / Ellipsoid have the same fields; their treedefs must differ
+    (else a jitted function may run one's compiled program for the other), and one jitted
+    function gives each its own sdf."""
+    pairs = [(S.Cylinder.default(), S.Capsule.default()), (S.Box.default(), S.Ellipsoid.default())]
+    sdf = jax.jit(lambda shape, p: shape.sdf(p))
+    p = jnp.array([0.9, 0.9, 0.9]) * pairs[1][0].aabb()[1]  # near a box corner
+    for a, b in pairs:
+        assert jax.tree.structure(a) != jax.tree.structure(b)
+        for shape in (a, b, a):
+            np.testing.assert_allclose(sdf(shape, p), shape.sdf(p), rtol=1e-6)
+        assert abs(float(a.sdf(p)) - float(b.sdf(p))) > 1e-4
+
+
 ray_batch = chunked(lambda s, o, d: s.ray_cast(o, d))
 sdf_batch = chunked(lambda s, p: s.sdf(p))
 normal_batch = chunked(lambda s, p: s.normal(p))
