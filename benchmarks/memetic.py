@@ -84,7 +84,8 @@ def curves(problems, keys, config, memetic_config, ratio) -> dict:
 
     def memetic_one(p, s):
         return memetic.run(s, partial(synthesis.population_fitness, p),
-                           partial(memetic.grasp_cost_and_grad, p), p.gene_lo, p.gene_hi,
+                           partial(memetic.grasp_cost_and_grad, p),
+                           partial(synthesis._sample, p), p.gene_lo, p.gene_hi,
                            synthesis._periodic(), config, memetic_config, 1)
 
     memetic_step = jax.jit(jax.vmap(memetic_one))

@@ -3,7 +3,7 @@
 The paper's pseudo-code, and how each line is implemented here (``N = pop_size``):
 
 * **001–004, initial population.** Random individuals are drawn until ``N`` of them verify the
-  conditions (``feasible``). Drawing is batched: each round draws ``oversample * N``
+  conditions (``feasible``). Drawing is batched: each initial round draws ``n_children``
   candidates with ``sample_fn`` and evaluates them in one call; the first feasible ones fill
   the population. At most ``max_init_retries + 1`` rounds are drawn (a bound of its own: it
   is paid once per run, and random grasps are far less often feasible than children). If only
@@ -23,9 +23,8 @@ The paper's pseudo-code, and how each line is implemented here (``N = pop_size``
   ``p_crossover`` (otherwise the children are copies of the parents); a pair is accepted only
   if *both* children are feasible (line 013), until ``N`` children are formed. Batched: each
   round makes ``N`` candidate children (``N / 2`` pairs) at once and keeps the accepted pairs,
-  until every pair is filled or ``crossover_rounds`` rounds were drawn (under vmap a round
-  that one run needs is paid by every run of the batch). Slots still empty after the last
-  round keep the parents (they are feasible).
+  until every pair is filled or ``crossover_rounds`` rounds were drawn. Slots still empty
+  after the last round keep the parents (they are feasible).
 * **016, elitism.** The pseudo-code does not say how the ``N`` children and the "6 best"
   make the new population. Here: the ``n_elite`` (6) best of the previous population compete
   with the ``N`` children, the ``N`` best of these ``N + n_elite`` form the new population, and
@@ -49,21 +48,24 @@ Genes live in the box ``[lo, hi]``: an ordinary gene is reflected at the bounds,
 gene lives on the circle ``[lo, hi)`` of period ``hi - lo``, is wrapped, and is blended along
 the short arc.
 
-Cost and counting: a generation is one ``while_loop`` of rounds, each a single fitness call
-of ``n_children`` (``N`` rounded up to pairs) rows: the crossover rounds (usually one or two;
-more only when feasible children are rare), then one round for the mutants, padded with
-copies of the population. The compiled program thus holds ``fitness_fn`` twice (the initial
-population's rounds, ``oversample * N`` rows, and the generation's), which bounds its compile
-time. ``evaluations`` counts every row passed to ``fitness_fn``, ``retries`` every round
-drawn beyond the first (initial population and crossover). Under ``jax.vmap`` (``evolve_many``)
-each ``while_loop`` runs until its slowest run stops; finished runs are frozen (their state no
-longer changes), so a batched run follows the same trajectory as the run alone (its floats may
-differ by rounding where vmap changes how XLA computes ``fitness_fn``).
+Cost and counting: a whole run is one ``while_loop`` of rounds, each a single fitness call
+of ``n_children`` (``N`` rounded up to pairs) rows, whatever the run is doing: an initial
+round, a crossover round (usually one or two per generation; more only when feasible children
+are rare) or the generation's mutation round (padded with copies of the population). The
+compiled program thus holds ``fitness_fn`` once, which bounds its compile time; and under
+``jax.vmap`` (``evolve_many``) every run goes on at its own pace (a run drawing its initial
+population or a third crossover round does not hold the others at a generation's end): the
+loop runs until the slowest run stops, finished runs frozen (their state no longer changes),
+so a batched run follows the same trajectory as the run alone (its floats may differ by
+rounding where vmap changes how XLA computes ``fitness_fn``). ``evaluations`` counts every row
+passed to ``fitness_fn``, ``retries`` every round drawn beyond the first (initial population
+and each generation's crossover).
 
-Randomness: the run's key is split once into the initial population's rounds and a generation
-key; generation ``g`` splits ``fold_in(generation_key, g)`` into its crossover key (round ``r``
-draws from ``fold_in(crossover_key, r)``) and its mutation keys. A run driven in chunks
-(``init`` / ``run`` / ``result``) is thus bit-identical to ``evolve`` with the same key.
+Randomness: the run's key is split once into an initial key (round ``r`` of the initial
+population draws from ``fold_in(init_key, r)``) and a generation key; generation ``g`` splits
+``fold_in(generation_key, g)`` into its crossover key (round ``r`` draws from
+``fold_in(crossover_key, r)``) and its mutation keys. A run driven in chunks (``init`` /
+``run`` / ``result``) is thus bit-identical to ``evolve`` with the same key.
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from functools import partial
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -101,8 +103,7 @@ class GAConfig:
     max_generations: int = 1000
     stable_generations: int = 30  # 0: no stability test, run to max_generations
     stable_rtol: float = 1e-3
-    oversample: int = 4  # initial candidates drawn per round, as a multiple of pop_size
-    max_init_retries: int = 63  # extra rounds for the initial population
+    max_init_retries: int = 255  # extra rounds (of n_children draws) for the initial population
     crossover_rounds: int = 12  # most rounds of n_children candidates for one generation
     mutation_scale_min: float = 1e-3  # Gaussian std, log-uniform in [min, max] * (hi - lo)
     mutation_scale_max: float = 0.3
@@ -133,7 +134,6 @@ class GAConfig:
                 f"stable_generations must be >= 0 (0 = off), got {self.stable_generations}",
             ),
             (self.stable_rtol >= 0.0, f"stable_rtol must be >= 0, got {self.stable_rtol}"),
-            (self.oversample >= 1, f"oversample must be >= 1, got {self.oversample}"),
             (
                 self.crossover_rounds >= 1,
                 f"crossover_rounds must be >= 1, got {self.crossover_rounds}",
@@ -172,6 +172,7 @@ class GAConfig:
     jax.tree_util.register_dataclass,
     data_fields=[
         "key",
+        "init_key",
         "population",
         "fitness",
         "generation",
@@ -184,17 +185,26 @@ class GAConfig:
         "feasible_found",
         "done",
         "p_mutation",
+        "initialising",
+        "init_rounds",
+        "found",
+        "crossover_rounds",
+        "filled",
+        "children",
+        "child_fitness",
     ],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
 class GAState:
-    """The state of one run between generations (population sorted, best first)."""
+    """The state of one run between rounds (population sorted, best first, once initialised)."""
 
     key: jax.Array
     """Generation ``g`` draws its random numbers from ``fold_in(key, g)``."""
+    init_key: jax.Array
+    """Initial round ``r`` draws its candidates from ``fold_in(init_key, r)``."""
     population: jax.Array
-    """Shape: (N, D), sorted by fitness."""
+    """Shape: (N, D), sorted by fitness; while initialising, the feasible draws so far first."""
     fitness: jax.Array
     """Shape: (N,), ascending, ``inf`` for infeasible."""
     generation: jax.Array
@@ -213,12 +223,26 @@ class GAState:
     converged: jax.Array
     """The stability test stopped the run (bool)."""
     feasible_found: jax.Array
-    """A feasible initial individual was found (bool)."""
+    """A feasible initial individual was found (bool; False while initialising)."""
     done: jax.Array
-    """No generation left to run (bool)."""
+    """No round left to run (bool)."""
     p_mutation: jax.Array
     """The mutation probability, ``config.p_mutation`` from `init`; traced, so a sweep over it
     (``dataclasses.replace`` of the initial state) shares one compiled GA."""
+    initialising: jax.Array
+    """The initial population is still being drawn (bool)."""
+    init_rounds: jax.Array
+    """Initial rounds drawn (int32)."""
+    found: jax.Array
+    """Feasible initial individuals found so far (int32)."""
+    crossover_rounds: jax.Array
+    """Crossover rounds drawn in the current generation (int32; 0: it has not started)."""
+    filled: jax.Array
+    """Children pairs accepted in the current generation (int32)."""
+    children: jax.Array
+    """Shape: (P, 2, D), the current generation's accepted pairs (``P = n_children / 2``)."""
+    child_fitness: jax.Array
+    """Shape: (P, 2)."""
 
 
 @partial(
@@ -354,88 +378,52 @@ def _fill(items, item_fitness, filled, candidates, fitness, accepted):
     return items, item_fitness, jnp.minimum(filled + jnp.sum(accepted, dtype=jnp.int32), slots)
 
 
-def _draw_until_full(round_keys, draw, items, item_fitness):
-    """Fill ``items`` (S, ...) with the first accepted candidates of up to one draw per key.
-
-    ``round_keys``: (max_rounds,) keys. ``draw(key) -> (candidates (M, ...), fitness (M, ...),
-    accepted (M,))``. Slots never filled keep their initial content. Returns
-    ``(items, item_fitness, filled, rounds)``.
-    """
-    slots, max_rounds = items.shape[0], round_keys.shape[0]
-
-    def one_round(carry):
-        rounds, filled, items, item_fitness = carry
-        items, item_fitness, filled = _fill(items, item_fitness, filled,
-                                            *draw(round_keys[rounds]))
-        return rounds + 1, filled, items, item_fitness
-
-    def unfinished(carry):
-        rounds, filled, _, _ = carry
-        return (filled < slots) & (rounds < max_rounds)
-
-    zero = jnp.zeros((), jnp.int32)
-    rounds, filled, items, item_fitness = jax.lax.while_loop(
-        unfinished, one_round, (zero, zero, items, item_fitness)
-    )
-    return items, item_fitness, filled, rounds
-
-
 def _sorted(population: jax.Array, fitness: jax.Array, keep: int):
     """The ``keep`` best of a population (M, D), ascending fitness (stable for ties)."""
     order = jnp.argsort(fitness)[:keep]
     return population[order], fitness[order]
 
 
-def init(
-    key: jax.Array,
-    fitness_fn: FitnessFn,
-    sample_fn: SampleFn,
-    lo: jax.Array,
-    hi: jax.Array,
-    periodic: jax.Array,
-    config: GAConfig,
-) -> GAState:
-    """Draw a feasible initial population (pseudo-code lines 001–004).
+def init(key: jax.Array, lo: jax.Array, hi: jax.Array, periodic: jax.Array,
+         config: GAConfig) -> GAState:
+    """A run's state before its first round: `run` draws the initial population (lines
+    001–004) in its first rounds, then the generations.
 
     Args:
       key: the run's key.
-      fitness_fn: ``x (M, D) -> (fitness (M,), feasible (M,))``, pure JAX.
-      sample_fn: ``(key, M) -> (M, D)`` candidates; they are put into the box.
-      lo, hi: box bounds. Shape: (D,).
+      lo, hi: box bounds. Shape: (D,), float32 or float64 (kept).
       periodic: genes that wrap around ``[lo, hi)``. Shape: (D,) bool.
       config: the GA's parameters.
     """
     space = _space(lo, hi, periodic)
-    n, draws = config.pop_size, config.oversample * config.pop_size
-
-    def draw(k):
-        x = _into_box(jnp.asarray(sample_fn(k, draws), space.lo.dtype), space)
-        fitness, feasible = _evaluate(fitness_fn, x)
-        return x, fitness, feasible
-
-    generation_key, *round_keys = jax.random.split(key, config.max_init_retries + 2)
+    n, n_pairs = config.pop_size, config.n_children // 2
+    dtype = space.lo.dtype
     midpoint = jnp.broadcast_to(0.5 * (space.lo + space.hi), (n,) + space.lo.shape)
-    population, fitness, found, rounds = _draw_until_full(
-        jnp.stack(round_keys), draw, midpoint, jnp.full((n,), jnp.inf, space.lo.dtype)
-    )
-    index = jnp.arange(n)
-    repeat = jnp.where(index < found, index, index % jnp.maximum(found, 1))
-    population, fitness = _sorted(population[repeat], fitness[repeat], n)
-    feasible_found = found > 0
+    no_fitness = jnp.full((n,), jnp.inf, dtype)
+    generation_key, init_key = jax.random.split(key)
+    zero, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
     return GAState(
         key=generation_key,
-        population=population,
-        fitness=fitness,
-        generation=jnp.zeros((), jnp.int32),
-        evaluations=rounds * draws,
-        retries=rounds - 1,
-        history=jnp.full((config.max_generations,), jnp.inf, space.lo.dtype),
-        initial_population=population,
-        initial_fitness=fitness,
-        converged=jnp.zeros((), bool),
-        feasible_found=feasible_found,
-        done=~feasible_found,
-        p_mutation=jnp.asarray(config.p_mutation, space.lo.dtype),
+        init_key=init_key,
+        population=midpoint,
+        fitness=no_fitness,
+        generation=zero,
+        evaluations=zero,
+        retries=zero,
+        history=jnp.full((config.max_generations,), jnp.inf, dtype),
+        initial_population=midpoint,
+        initial_fitness=no_fitness,
+        converged=false,
+        feasible_found=false,
+        done=false,
+        p_mutation=jnp.asarray(config.p_mutation, dtype),
+        initialising=jnp.ones((), bool),
+        init_rounds=zero,
+        found=zero,
+        crossover_rounds=zero,
+        filled=zero,
+        children=jnp.broadcast_to(midpoint[:1], (n_pairs, 2) + space.lo.shape),
+        child_fitness=jnp.full((n_pairs, 2), jnp.inf, dtype),
     )
 
 
@@ -470,31 +458,47 @@ def _mutants(keys, others, space: _Space, config: GAConfig, p_mutation):
     return _into_box(others + scale * space.width * noise, space), u[:, 0] < p_mutation
 
 
-class _Rounds(NamedTuple):
-    """The carry of a generation's rounds (see `_generation`)."""
+def _stable(history, generation, initial_best, config: GAConfig) -> jax.Array:
+    """The stop test after ``generation`` generations (see the module docstring)."""
+    window = config.stable_generations
+    if window == 0:
+        return jnp.zeros((), bool)
+    best = history[generation - 1]
+    past_index = generation - 1 - window
+    past = jnp.where(past_index >= 0, history[jnp.maximum(past_index, 0)], initial_best)
+    return (generation >= window) & (past - best <= config.stable_rtol * jnp.abs(past))
 
-    rounds: jax.Array  # crossover rounds drawn
-    filled: jax.Array  # accepted pairs
-    children: jax.Array  # (P, 2, D), unfilled pairs keep parents
-    child_fitness: jax.Array  # (P, 2)
-    population: jax.Array  # (N, D), after the mutation round
-    fitness: jax.Array  # (N,)
-    mutated: jax.Array  # the mutation round is done
 
+def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _Space,
+           config: GAConfig) -> GAState:
+    """One round: a single fitness call of ``n_children`` rows, whichever the run's phase.
 
-def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GAConfig) -> GAState:
-    """One generation (lines 007–020) and the stop test; no check of ``state.done``.
-
-    One ``while_loop`` of rounds, each one fitness call of ``n_children`` rows (a single copy
-    of ``fitness_fn`` in the compiled program): crossover rounds until every pair is accepted
-    (at most ``crossover_rounds``), then one round for the mutants (padded).
+    An initial round (lines 001–004) draws candidates and keeps the feasible ones; a
+    crossover round (lines 011–015) keeps the pairs whose children are both feasible; the
+    mutation round (lines 016–020) ends the generation (or the crossover's last round does,
+    when nothing is mutated), then the stop test runs. No check of ``state.done``.
     """
-    n, n_elite, rows = config.pop_size, config.n_elite, config.n_children
-    n_pairs, mutating = rows // 2, config.n_elite < config.pop_size
+    n, n_elite, n_parents, rows = (config.pop_size, config.n_elite, config.n_parents,
+                                   config.n_children)
+    n_pairs, mutating = rows // 2, n_elite < n
+    initialising = state.initialising
+    crossing = ~initialising & (state.filled < n_pairs) & (
+        state.crossover_rounds < config.crossover_rounds)
+    mutation_round = ~initialising & ~crossing
+
+    # the candidates of each phase (cheap next to the fitness call)
+    drawn = _into_box(jnp.asarray(
+        sample_fn(jax.random.fold_in(state.init_key, state.init_rounds), rows), space.lo.dtype),
+        space)
     keys = jax.random.split(jax.random.fold_in(state.key, state.generation), 3)
     crossover_key, mutation_keys = keys[0], keys[1:]
-    parents = state.population[: config.n_parents]
-    fallback = jnp.resize(jnp.arange(config.n_parents), (n_pairs, 2))
+    parents = state.population[:n_parents]
+    fallback = jnp.resize(jnp.arange(n_parents), (n_pairs, 2))  # unfilled pairs keep parents
+    starting = state.crossover_rounds == 0
+    children = jnp.where(starting, parents[fallback], state.children)
+    child_fitness = jnp.where(starting, state.fitness[:n_parents][fallback], state.child_fitness)
+    pairs = _pairs(jax.random.fold_in(crossover_key, state.crossover_rounds), parents, space,
+                   config)
 
     def merged(children, child_fitness):  # line 016: elites and children, the N best
         return _sorted(
@@ -503,110 +507,103 @@ def _generation(state: GAState, fitness_fn: FitnessFn, space: _Space, config: GA
             n,
         )
 
-    def crossing(c: _Rounds):
-        return (c.filled < n_pairs) & (c.rounds < config.crossover_rounds)
+    population, fitness = merged(children, child_fitness)
+    mutants, picked = _mutants(mutation_keys, population[n_elite:], space, config,
+                               state.p_mutation)
+    padded = jnp.concatenate([mutants, population[: rows - mutants.shape[0]]])
+    candidates = jnp.where(initialising, drawn,
+                           jnp.where(crossing, pairs.reshape(rows, -1), padded))
+    candidate_fitness, feasible = _evaluate(fitness_fn, candidates)
 
-    def unfinished(c: _Rounds):
-        return crossing(c) | (mutating & ~c.mutated)
+    # initial rounds: the first feasible draws fill the population
+    init_population, init_fitness, found = _fill(state.population, state.fitness, state.found,
+                                                 drawn, candidate_fitness, feasible)
+    init_rounds = state.init_rounds + initialising
+    init_over = initialising & ((found >= n) | (init_rounds > config.max_init_retries))
+    index = jnp.arange(n)
+    repeat = jnp.where(index < found, index, index % jnp.maximum(found, 1))
+    first_population, first_fitness = _sorted(init_population[repeat], init_fitness[repeat], n)
 
-    def one_round(c: _Rounds) -> _Rounds:
-        cross = crossing(c)
-        pairs = _pairs(jax.random.fold_in(crossover_key, c.rounds), parents, space, config)
-        population, fitness = merged(c.children, c.child_fitness)
-        mutants, picked = _mutants(mutation_keys, population[n_elite:], space, config,
-                                   state.p_mutation)
-        padded = jnp.concatenate([mutants, population[: rows - mutants.shape[0]]])
-        candidate_fitness, feasible = _evaluate(
-            fitness_fn, jnp.where(cross, pairs.reshape(rows, -1), padded)
-        )
-        # crossover (line 013): a pair is accepted when both children are feasible
-        accepted = cross & feasible.reshape(n_pairs, 2).all(axis=1)
-        children, child_fitness, filled = _fill(c.children, c.child_fitness, c.filled, pairs,
-                                                candidate_fitness.reshape(n_pairs, 2), accepted)
+    # crossover (line 013): a pair is accepted when both children are feasible
+    accepted = crossing & feasible.reshape(n_pairs, 2).all(axis=1)
+    children, child_fitness, filled = _fill(children, child_fitness, state.filled, pairs,
+                                            candidate_fitness.reshape(n_pairs, 2), accepted)
+    crossover_rounds = state.crossover_rounds + crossing
+    if mutating:
         # mutation (lines 019–020): a mutant is kept only if feasible
-        kept = ~cross & picked & feasible[: mutants.shape[0]]
+        kept = picked & feasible[: mutants.shape[0]]
         others = jnp.where(kept[:, None], mutants, population[n_elite:])
         other_fitness = jnp.where(kept, candidate_fitness[: mutants.shape[0]], fitness[n_elite:])
-        return _Rounds(
-            rounds=c.rounds + cross,
-            filled=filled,
-            children=children,
-            child_fitness=child_fitness,
-            population=jnp.where(
-                cross, c.population, jnp.concatenate([population[:n_elite], others])
-            ),
-            fitness=jnp.where(
-                cross, c.fitness, jnp.concatenate([fitness[:n_elite], other_fitness])
-            ),
-            mutated=c.mutated | ~cross,
-        )
-
-    zero = jnp.zeros((), jnp.int32)
-    c = jax.lax.while_loop(unfinished, one_round, _Rounds(
-        zero, zero, parents[fallback], state.fitness[: config.n_parents][fallback],
-        state.population, state.fitness, jnp.zeros((), bool)))
-    if mutating:
-        population, fitness = _sorted(c.population, c.fitness, n)
+        next_population, next_fitness = _sorted(
+            jnp.concatenate([population[:n_elite], others]),
+            jnp.concatenate([fitness[:n_elite], other_fitness]), n)
+        ends = mutation_round
     else:
-        population, fitness = merged(c.children, c.child_fitness)
+        next_population, next_fitness = merged(children, child_fitness)
+        ends = crossing & ~((filled < n_pairs) & (crossover_rounds < config.crossover_rounds))
 
-    generation = state.generation + 1
-    best = fitness[0]
-    history = state.history.at[generation - 1].set(best)
-    window = config.stable_generations
-    if window > 0:
-        past_index = generation - 1 - window
-        past = jnp.where(past_index >= 0, history[jnp.maximum(past_index, 0)],
-                         state.initial_fitness[0])
-        converged = (generation >= window) & (past - best <= config.stable_rtol * jnp.abs(past))
-    else:
-        converged = jnp.zeros((), bool)
+    generation = state.generation + ends
+    history = jnp.where(ends, state.history.at[state.generation].set(next_fitness[0]),
+                        state.history)
+    converged = ends & _stable(history, generation, state.initial_fitness[0], config)
+    feasible_found = jnp.where(init_over, found > 0, state.feasible_found)
+    pick = lambda when_init, when_ends, otherwise: jnp.where(
+        init_over, when_init, jnp.where(ends, when_ends, otherwise))
     return dataclasses.replace(
         state,
-        population=population,
-        fitness=fitness,
+        population=pick(first_population, next_population,
+                        jnp.where(initialising, init_population, state.population)),
+        fitness=pick(first_fitness, next_fitness,
+                     jnp.where(initialising, init_fitness, state.fitness)),
         generation=generation,
-        evaluations=state.evaluations + (c.rounds + mutating) * rows,
-        retries=state.retries + c.rounds - 1,
+        evaluations=state.evaluations + rows,
+        retries=state.retries + ((initialising & (state.init_rounds > 0))
+                                 | (crossing & (state.crossover_rounds > 0))),
         history=history,
+        initial_population=jnp.where(init_over, first_population, state.initial_population),
+        initial_fitness=jnp.where(init_over, first_fitness, state.initial_fitness),
         converged=converged,
-        done=converged | (generation >= config.max_generations),
+        feasible_found=feasible_found,
+        done=(init_over & ~feasible_found) | converged | (generation >= config.max_generations),
+        initialising=initialising & ~init_over,
+        init_rounds=init_rounds,
+        found=found,
+        crossover_rounds=jnp.where(ends, 0, crossover_rounds),
+        filled=jnp.where(ends, 0, filled),
+        children=children,
+        child_fitness=child_fitness,
     )
-
-
-def step(
-    state: GAState,
-    fitness_fn: FitnessFn,
-    lo: jax.Array,
-    hi: jax.Array,
-    periodic: jax.Array,
-    config: GAConfig,
-) -> GAState:
-    """One generation; a finished run (``state.done``) is returned unchanged."""
-    new = _generation(state, fitness_fn, _space(lo, hi, periodic), config)
-    return jax.tree.map(lambda old, updated: jnp.where(state.done, old, updated), state, new)
 
 
 def run(
     state: GAState,
     fitness_fn: FitnessFn,
+    sample_fn: SampleFn,
     lo: jax.Array,
     hi: jax.Array,
     periodic: jax.Array,
     config: GAConfig,
     n_generations: int | jax.Array | None = None,
 ) -> GAState:
-    """Run up to ``n_generations`` more generations (all that are left if None), one while_loop.
+    """Run rounds until ``n_generations`` more generations are done (all that are left if
+    None) or the run stops; the initial rounds, if still to draw, come first. One while_loop.
 
     Drive a run in chunks from Python (for a progress bar) with a jitted ``run`` and a fixed
-    ``n_generations``; the result equals ``evolve`` with the same key.
+    ``n_generations``; the result equals ``evolve`` with the same key. A finished run
+    (``state.done``) is returned unchanged.
+
+    Args:
+      state: from `init` or an earlier `run`.
+      fitness_fn: ``x (M, D) -> (fitness (M,), feasible (M,))``, pure JAX.
+      sample_fn: ``(key, M) -> (M, D)`` candidates; they are put into the box.
+      lo, hi, periodic, config: as given to `init`.
     """
     space = _space(lo, hi, periodic)
     limit = config.max_generations if n_generations is None else n_generations
     stop = state.generation + jnp.asarray(limit, jnp.int32)
     return jax.lax.while_loop(
         lambda s: ~s.done & (s.generation < stop),
-        lambda s: _generation(s, fitness_fn, space, config),
+        lambda s: _round(s, fitness_fn, sample_fn, space, config),
         state,
     )
 
@@ -653,8 +650,8 @@ def evolve(
       periodic: genes on the circle ``[lo, hi)``. Shape: (D,) bool.
       config: the GA's parameters (``GAConfig.paper()`` by default).
     """
-    state = init(key, fitness_fn, sample_fn, lo, hi, periodic, config)
-    return result(run(state, fitness_fn, lo, hi, periodic, config))
+    state = init(key, lo, hi, periodic, config)
+    return result(run(state, fitness_fn, sample_fn, lo, hi, periodic, config))
 
 
 def evolve_many(
@@ -669,11 +666,11 @@ def evolve_many(
 ) -> GAResult:
     """``R`` independent runs in one vmapped computation.
 
-    The while_loops run until the slowest run stops; finished runs are frozen, so run ``r``
-    follows ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone. The device computes
-    every round for every run (masked), while ``evaluations`` counts a run's own rows only: a
-    generation costs the whole batch the crossover rounds of its slowest run (with 10,000
-    cylinder runs, some run needs a second round in nearly every generation).
+    The while_loop of rounds runs until the slowest run stops; finished runs are frozen, so
+    run ``r`` follows ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone. Each run
+    is in its own phase (initial draws, crossover, mutation) at each round, so the device's
+    work is (rounds of the slowest run) x R x ``n_children`` rows, while ``evaluations``
+    counts a run's own rows only.
 
     Args:
       keys: one key per run (see ``run_keys``). Shape: (R,) typed keys or (R, 2) raw keys.

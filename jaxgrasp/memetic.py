@@ -135,8 +135,8 @@ def _refine_best(state: ga.GAState, cost_grad_fn, lo, hi, periodic, config: ga.G
     return refined, k * memetic.steps
 
 
-def run(state: MemeticState, fitness_fn: ga.FitnessFn, cost_grad_fn: CostGradFn, lo, hi,
-        periodic, config: ga.GAConfig, memetic: MemeticConfig,
+def run(state: MemeticState, fitness_fn: ga.FitnessFn, cost_grad_fn: CostGradFn,
+        sample_fn: ga.SampleFn, lo, hi, periodic, config: ga.GAConfig, memetic: MemeticConfig,
         n_chunks: int | None = None) -> MemeticState:
     """Up to ``n_chunks`` chunks (all that are left if None) of ``memetic.every`` generations,
     each followed by a refinement of the best individuals; a finished run is left unchanged."""
@@ -144,9 +144,11 @@ def run(state: MemeticState, fitness_fn: ga.FitnessFn, cost_grad_fn: CostGradFn,
 
     def chunk(carry):
         count, s = carry
-        ran = ga.run(s.ga, fitness_fn, lo, hi, periodic, config, memetic.every)
+        ran = ga.run(s.ga, fitness_fn, sample_fn, lo, hi, periodic, config, memetic.every)
         refined, rows = _refine_best(ran, cost_grad_fn, lo, hi, periodic, config, memetic)
-        new = MemeticState(refined, s.grad_evaluations + rows)
+        found = ran.feasible_found  # no refinement of a run without a feasible population
+        new = MemeticState(jax.tree.map(lambda a, b: jnp.where(found, b, a), ran, refined),
+                           s.grad_evaluations + jnp.where(found, rows, 0))
         return count + 1, jax.tree.map(lambda a, b: jnp.where(s.ga.done, a, b), s, new)
 
     zero = jnp.zeros((), jnp.int32)
@@ -163,9 +165,9 @@ def evolve(key, fitness_fn: ga.FitnessFn, cost_grad_fn: CostGradFn, sample_fn: g
     value-and-gradient rows spent (int32).
     """
     config, memetic = config or ga.GAConfig.paper(), memetic or MemeticConfig()
-    state = ga.init(key, fitness_fn, sample_fn, lo, hi, periodic, config)
-    state = run(MemeticState(state, jnp.zeros((), jnp.int32)), fitness_fn, cost_grad_fn, lo, hi,
-                periodic, config, memetic)
+    state = ga.init(key, lo, hi, periodic, config)
+    state = run(MemeticState(state, jnp.zeros((), jnp.int32)), fitness_fn, cost_grad_fn,
+                sample_fn, lo, hi, periodic, config, memetic)
     return ga.result(state.ga), state.grad_evaluations
 
 

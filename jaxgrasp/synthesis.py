@@ -52,19 +52,17 @@ def _periodic():
 
 @partial(jax.jit, static_argnames="config")
 def init_state(problem, key: jax.Array, config: ga.GAConfig) -> ga.GAState:
-    """The GA's feasible initial population for `problem`."""
-    return ga.init(
-        key, partial(population_fitness, problem), partial(_sample, problem),
-        problem.gene_lo, problem.gene_hi, _periodic(), config,
-    )
+    """The GA's state before its first round for `problem` (`advance` draws the initial
+    population)."""
+    return ga.init(key, problem.gene_lo, problem.gene_hi, _periodic(), config)
 
 
 @partial(jax.jit, static_argnames=("config", "n_generations"))
 def advance(problem, state: ga.GAState, config: ga.GAConfig, n_generations: int) -> ga.GAState:
     """Run up to `n_generations` more generations (drive a progress bar from Python)."""
     return ga.run(
-        state, partial(population_fitness, problem), problem.gene_lo, problem.gene_hi,
-        _periodic(), config, n_generations,
+        state, partial(population_fitness, problem), partial(_sample, problem), problem.gene_lo,
+        problem.gene_hi, _periodic(), config, n_generations,
     )
 
 

@@ -97,25 +97,20 @@ def evolve_batch(config):
     )
 
 
-@jax.jit
-def init_short(key, params):
-    fitness_fn, sample_fn = partial(sphere_fitness, params), partial(box_sampler, params)
-    return ga.init(key, fitness_fn, sample_fn, LO, HI, PERIODIC, SHORT)
+def init_short(key):
+    """A run before its first round (`run` draws the initial population)."""
+    return ga.init(key, LO, HI, PERIODIC, SHORT)
 
 
 @jax.jit
 def run_short(state, params, n_generations):
-    return ga.run(state, partial(sphere_fitness, params), LO, HI, PERIODIC, SHORT, n_generations)
-
-
-@jax.jit
-def step_short(state, params):
-    return ga.step(state, partial(sphere_fitness, params), LO, HI, PERIODIC, SHORT)
+    fitness_fn, sample_fn = partial(sphere_fitness, params), partial(box_sampler, params)
+    return ga.run(state, fitness_fn, sample_fn, LO, HI, PERIODIC, SHORT, n_generations)
 
 
 def evolve_short(key, params):
     """One run alone (not vmapped), as ``ga.evolve`` does it: init, then run to the stop."""
-    return ga.result(run_short(init_short(key, params), params, SHORT.max_generations))
+    return ga.result(run_short(init_short(key), params, SHORT.max_generations))
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +175,7 @@ def test_every_generation_feasible_and_in_box_one_generation_chunks_equal_one_ru
     params = take(make_params(jax.random.key(6), 1), 0)
     params["target"] = params["target"].at[3:5].set(jnp.array([PI - 0.05, -PI + 0.05]))
     key = jax.random.key(7)
-    state = init_short(key, params)
+    state = init_short(key)
     crossed_seam = False
     while not bool(state.done):
         state = run_short(state, params, 1)
@@ -238,28 +233,26 @@ def test_evaluations_count_the_rows_fitness_fn_received_float64_kept():
         params = {"target": jnp.zeros(7, x.dtype), "radius": 0.4, "nan_below": -jnp.inf}
         return sphere_fitness(params, x)
 
-    config = SHORT.replace(max_generations=20, oversample=2)
+    config = SHORT.replace(max_generations=20)
     with jax.enable_x64(True):
         lo, hi = LO.astype(np.float64), HI.astype(np.float64)
         sample = lambda key, m: jax.random.uniform(key, (m, 7), jnp.float64, lo, hi)
-        res = jax.jit(
-            lambda key: ga.evolve(key, counted_fitness, sample, lo, hi, PERIODIC, config)
-        )(jax.random.key(12))
-        jax.block_until_ready(res)
+        state = jax.jit(lambda key: ga.run(ga.init(key, lo, hi, PERIODIC, config),
+                                           counted_fitness, sample, lo, hi, PERIODIC, config)
+                        )(jax.random.key(12))
+        jax.block_until_ready(state)
+    res = ga.result(state)
     assert res.best_x.dtype == np.float64 and res.history.dtype == np.float64
     assert res.population_fitness.dtype == np.float64
     generations, retries = int(res.generations), int(res.retries)
-    assert generations == config.max_generations and retries > 0
+    assert generations == config.max_generations
     assert int(res.evaluations) == sum(rows)
-    per_round = config.oversample * config.pop_size
-    per_generation_round = config.n_children  # crossover rounds and the (padded) mutants
-    assert per_round != per_generation_round
-    assert set(rows) == {per_round, per_generation_round}
-    init_retries = rows.count(per_round) - 1
+    assert set(rows) == {config.n_children}  # one call size: initial, crossover, mutants
+    init_retries = int(state.init_rounds) - 1
     crossover_retries = retries - init_retries
-    assert crossover_retries > 0
-    # each generation: its crossover rounds (one + retries) and one mutation round
-    assert rows.count(per_generation_round) == 2 * generations + crossover_retries
+    assert init_retries > 0 and crossover_retries > 0
+    # the initial rounds, then each generation's crossover rounds (one + retries) and mutants
+    assert len(rows) == int(state.init_rounds) + 2 * generations + crossover_retries
     assert (np.linalg.norm(res.population[:, :3], axis=-1) <= 0.4).all()
 
 
@@ -270,7 +263,7 @@ def test_no_feasible_point_is_a_value_not_nan():
     assert float(res.best_fitness) == np.inf
     assert int(res.generations) == 0
     init_rounds = SHORT.max_init_retries + 1
-    assert int(res.evaluations) == init_rounds * SHORT.oversample * SHORT.pop_size
+    assert int(res.evaluations) == init_rounds * SHORT.n_children
     assert int(res.retries) == SHORT.max_init_retries
     assert not np.isnan(np.asarray(res.history)).any()
     assert (
@@ -327,15 +320,18 @@ def test_into_box_reflects_and_wraps_against_a_reference():
     np.testing.assert_allclose(into_box(x), expected, atol=BOX_ATOL)
 
 
-def test_step_is_one_generation_and_freezes_a_finished_run():
+def test_run_draws_the_population_first_counts_generations_and_freezes_a_finished_run():
     params = take(make_params(jax.random.key(18), 1), 0)
-    fresh = init_short(jax.random.key(19), params)
-    stepped = step_short(fresh, params)
-    assert int(stepped.generation) == 1
-    assert_states_equal(stepped, run_short(fresh, params, 1))
+    fresh = init_short(jax.random.key(19))
+    assert bool(fresh.initialising) and int(fresh.evaluations) == 0
+    one = run_short(fresh, params, 1)
+    assert int(one.generation) == 1 and not bool(one.initialising)
+    assert bool(one.feasible_found) and int(one.init_rounds) >= 1
+    assert np.isfinite(np.asarray(one.initial_fitness)).all()
+    assert_states_equal(run_short(one, params, 1), run_short(fresh, params, 2))
     finished = run_short(fresh, params, SHORT.max_generations)
-    assert bool(finished.done)
-    assert_states_equal(step_short(finished, params), finished)
+    assert bool(finished.done) and int(finished.generation) == SHORT.max_generations
+    assert_states_equal(run_short(finished, params, 1), finished)
 
 
 @pytest.mark.parametrize(
@@ -350,7 +346,6 @@ def test_step_is_one_generation_and_freezes_a_finished_run():
         ({"n_parents": 1}, "n_parents"),
         ({"max_generations": 0}, "max_generations"),
         ({"stable_generations": -1}, "stable_generations"),
-        ({"oversample": 0}, "oversample"),
         ({"crossover_rounds": 0}, "crossover_rounds"),
         ({"max_init_retries": -1}, "max_init_retries"),
         ({"mutation_scale_min": 0.0}, "mutation_scale"),

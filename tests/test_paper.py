@@ -182,10 +182,10 @@ def test_study_mutation_rate_is_traced_and_equals_the_config_rate():
 
     @partial(jax.jit, static_argnames="config")
     def run(key, config, p_mutation=None):
-        state = ga.init(key, sphere_fitness, sample, lo, hi, periodic, config)
+        state = ga.init(key, lo, hi, periodic, config)
         if p_mutation is not None:
             state = dataclasses.replace(state, p_mutation=p_mutation)
-        return ga.result(ga.run(state, sphere_fitness, lo, hi, periodic, config))
+        return ga.result(ga.run(state, sphere_fitness, sample, lo, hi, periodic, config))
 
     key = jax.random.key(5)
     traced = run(key, config, jnp.float32(0.6))
