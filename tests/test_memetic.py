@@ -109,7 +109,9 @@ def test_memetic_ga_counts_gradient_rows_and_beats_the_plain_ga():
     chunks = -(-config.max_generations // every)
     assert (np.asarray(res.generations) == config.max_generations).all()
     assert (np.asarray(grad_rows) == chunks * mem.n_refine * mem.steps).all()
-    np.testing.assert_array_equal(res.evaluations, plain.evaluations)  # GA rows alike
+    for run in (res, plain):  # every GA round counted, the gradient rows apart
+        rounds = 1 + np.asarray(run.retries) + 2 * config.max_generations
+        np.testing.assert_array_equal(run.evaluations, config.n_children * rounds)
     history = np.asarray(res.history)
     assert (np.diff(history, axis=1) <= 0).all() and (history[:, -1] == res.best_fitness).all()
     assert (np.diff(np.asarray(res.population_fitness), axis=1) >= 0).all()

@@ -73,13 +73,6 @@ def maxima(lms):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "12-13 of 16 runs (75-81 %; two CPU runs, one H200) meet all three conditions; the others "
-    "stop short (one 30 deg off). The GA gains there only slowly: with the stability test off, "
-    "100 generations give 14/16, and the memetic GA 15/16 (benchmarks/memetic.py). Scans on the "
-    "previous hand design showed why: a narrow curved valley of T1 (centre offset, plane angle "
-    "and alpha coupled, the plane tilt stiff) where the isotropic multi-scale mutation and the "
-    "axis-wise blend rarely give a better feasible child."))
 def test_a_forces_only_gives_the_equilateral_grasp(cylinder_runs):
     crit = pr.criterion_a(cylinder_runs["a"].evaluation)
     summary = {k: np.round(crit[k], 3).tolist() for k in
