@@ -8,7 +8,7 @@ Tolerance: a row goes through the same per-row computation whatever the split, b
 vectorise a matmul differently for another batch size (measured here: 1 ulp on a (3, 5) @ (5,)
 product for a batch of 1 vs 11), so float results are compared to ``ROW_ULPS`` units in the
 last place and integer / key / bool results exactly. Random draws (``fold_in`` / ``split`` per
-row) and the GA runs' populations, best individuals and counts are checked bit for bit.
+row) and the GA runs' counts are checked bit for bit, their populations to ``ROW_ULPS``.
 """
 
 from __future__ import annotations
@@ -159,7 +159,7 @@ centres = np.random.default_rng(2).uniform(-0.5, 0.5, size=(6, 3)).astype(np.flo
 runs_batch = {{"key": ga.run_keys(jax.random.key(3), 6), "centre": centres}}
 alone = jax.jit(runs)(runs_batch)
 split = jax.jit(lambda b: sharding.sharded_map(runs, b, mesh=mesh))(runs_batch)
-same_runs = ("best_x", "best_fitness", "population", "generations", "evaluations")
+same_runs = ("generations", "evaluations", "retries", "converged", "feasible_found")
 report["ga_runs_equal"] = _equal([getattr(alone, f) for f in same_runs],
                                  [getattr(split, f) for f in same_runs])
 report["ga_ulps"] = _ulps(alone, split)
@@ -210,7 +210,9 @@ def test_put_batch_shards_rows_and_gather_round_trips(multi_device_report):
 
 @pytest.mark.slow
 def test_sharded_ga_runs_equal_unsharded():
-    """Same populations, best grasps and counts bit for bit; every other field within ulps."""
+    """The same trajectories (every count and flag bit for bit), every float within ulps: the
+    GA's round body is fused differently for 2 runs a device than for 6 on one, which moves
+    the populations by 1-2 ulps (measured) but no verdict or count."""
     report = _run_on_fake_devices(_GA_SCRIPT)
     assert report["devices"] == N_FAKE_DEVICES
     assert report["ga_runs_equal"]
