@@ -185,7 +185,6 @@ class GAConfig:
         "feasible_found",
         "done",
         "p_mutation",
-        "initialising",
         "init_rounds",
         "found",
         "crossover_rounds",
@@ -229,8 +228,6 @@ class GAState:
     p_mutation: jax.Array
     """The mutation probability, ``config.p_mutation`` from `init`; traced, so a sweep over it
     (``dataclasses.replace`` of the initial state) shares one compiled GA."""
-    initialising: jax.Array
-    """The initial population is still being drawn (bool)."""
     init_rounds: jax.Array
     """Initial rounds drawn (int32)."""
     found: jax.Array
@@ -243,6 +240,10 @@ class GAState:
     """Shape: (P, 2, D), the current generation's accepted pairs (``P = n_children / 2``)."""
     child_fitness: jax.Array
     """Shape: (P, 2)."""
+
+    def initialising(self, config: GAConfig) -> jax.Array:
+        """The initial population is still being drawn (bool)."""
+        return (self.found < config.pop_size) & (self.init_rounds <= config.max_init_retries)
 
 
 @partial(
@@ -417,7 +418,6 @@ def init(key: jax.Array, lo: jax.Array, hi: jax.Array, periodic: jax.Array,
         feasible_found=false,
         done=false,
         p_mutation=jnp.asarray(config.p_mutation, dtype),
-        initialising=jnp.ones((), bool),
         init_rounds=zero,
         found=zero,
         crossover_rounds=zero,
@@ -481,7 +481,7 @@ def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _S
     n, n_elite, n_parents, rows = (config.pop_size, config.n_elite, config.n_parents,
                                    config.n_children)
     n_pairs, mutating = rows // 2, n_elite < n
-    initialising = state.initialising
+    initialising = state.initialising(config)
     crossing = ~initialising & (state.filled < n_pairs) & (
         state.crossover_rounds < config.crossover_rounds)
     mutation_round = ~initialising & ~crossing
@@ -565,7 +565,6 @@ def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _S
         converged=converged,
         feasible_found=feasible_found,
         done=(init_over & ~feasible_found) | converged | (generation >= config.max_generations),
-        initialising=initialising & ~init_over,
         init_rounds=init_rounds,
         found=found,
         crossover_rounds=jnp.where(ends, 0, crossover_rounds),

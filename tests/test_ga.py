@@ -323,9 +323,9 @@ def test_into_box_reflects_and_wraps_against_a_reference():
 def test_run_draws_the_population_first_counts_generations_and_freezes_a_finished_run():
     params = take(make_params(jax.random.key(18), 1), 0)
     fresh = init_short(jax.random.key(19))
-    assert bool(fresh.initialising) and int(fresh.evaluations) == 0
+    assert bool(fresh.initialising(SHORT)) and int(fresh.evaluations) == 0
     one = run_short(fresh, params, 1)
-    assert int(one.generation) == 1 and not bool(one.initialising)
+    assert int(one.generation) == 1 and not bool(one.initialising(SHORT))
     assert bool(one.feasible_found) and int(one.init_rounds) >= 1
     assert np.isfinite(np.asarray(one.initial_fitness)).all()
     assert_states_equal(run_short(one, params, 1), run_short(fresh, params, 2))
