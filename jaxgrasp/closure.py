@@ -40,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp.geometry import safe_norm
+
 HIGHEST = jax.lax.Precision.HIGHEST
 
 _EDGES = ((0, 1), (0, 2), (1, 2))  # edge k joins contacts _EDGES[k]; tension s[k] squeezes it
@@ -53,13 +55,6 @@ def _selector(groups) -> np.ndarray:
 # Selections as constant matrices (cheaper to compile than gathers).
 _PAIRS = _selector(list(itertools.combinations(range(6), 2)))  # (2, 15, 6)
 _TRIPLES = _selector(list(itertools.combinations(range(6), 3)))  # (3, 20, 6)
-
-
-def safe_norm(x: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
-    """Euclidean norm with a finite, zero gradient at zero (double where)."""
-    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
-    nonzero = sq > jnp.finfo(x.dtype).tiny
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
 def safe_normalize(x: jax.Array, axis: int = -1) -> jax.Array:

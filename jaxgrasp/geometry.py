@@ -5,6 +5,7 @@ Quaternions are (w, x, y, z) as in MuJoCo. Every function keeps the input dtype.
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 
 import jax
@@ -19,10 +20,38 @@ def eps(x) -> jnp.ndarray:
     return jnp.sqrt(jnp.finfo(jnp.result_type(x, jnp.float32)).eps)
 
 
-def safe_norm(v: jnp.ndarray, axis: int = -1) -> jnp.ndarray:
-    """Euclidean norm with a finite gradient at zero (double-where)."""
-    sq = jnp.sum(v * v, axis=axis)
-    nonzero = sq > 0
+#: Longest axis that `axis_sum` and `axis_max` write out term by term.
+SHORT_AXIS = 4
+
+
+def _terms(x: jnp.ndarray, axis: int, keepdims: bool) -> list[jnp.ndarray]:
+    return [jax.lax.index_in_dim(x, i, axis, keepdims) for i in range(x.shape[axis])]
+
+
+def axis_sum(x: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
+    """``jnp.sum`` over one axis, added up term by term when the axis is short (≤ 4).
+
+    XLA's CPU backend hands a small reduction to a library call (YNNPACK) that costs several
+    times the arithmetic and ends the surrounding loop fusion; written-out adds stay inside it.
+    """
+    if x.shape[axis] > SHORT_AXIS:
+        return jnp.sum(x, axis=axis, keepdims=keepdims)
+    terms = _terms(x, axis, keepdims)
+    return functools.reduce(jnp.add, terms[1:], terms[0])
+
+
+def axis_max(x: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
+    """``jnp.max`` over one axis, term by term when the axis is short (see `axis_sum`)."""
+    if x.shape[axis] > SHORT_AXIS:
+        return jnp.max(x, axis=axis, keepdims=keepdims)
+    terms = _terms(x, axis, keepdims)
+    return functools.reduce(jnp.maximum, terms[1:], terms[0])
+
+
+def safe_norm(v: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
+    """Euclidean norm with a finite, zero gradient at zero (double where)."""
+    sq = axis_sum(v * v, axis, keepdims)
+    nonzero = sq > jnp.finfo(sq.dtype).tiny
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1)), 0)
 
 

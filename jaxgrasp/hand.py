@@ -746,6 +746,24 @@ def fused(values):
     return jax.tree.unflatten(tree, list(_fused(*flat)))
 
 
+def _barrier_cpu(*flat):
+    return jax.lax.optimization_barrier(flat)
+
+
+def materialised(values):
+    """``values`` (a pytree of arrays) unchanged, written to memory once on the CPU.
+
+    The CPU backend fuses a cheap-looking producer into each of its consumers, and with no
+    multi-output fusion every consumer kernel then recomputes it: the hand's capsules (the
+    forward kinematics of every link) were recomputed by each kernel of the clearance search,
+    which took twice as long as with the capsules stored. Other platforms get the values as
+    they are.
+    """
+    flat, tree = jax.tree.flatten(values)
+    out = jax.lax.platform_dependent(*flat, cpu=_barrier_cpu, default=lambda *xs: xs)
+    return jax.tree.unflatten(tree, list(out))
+
+
 @jax.custom_jvp
 def reciprocal(x):
     """``1 / x`` for positive finite ``x`` from multiplies only (1 ulp), `fused`-friendly.
@@ -993,9 +1011,10 @@ def link_capsules(kin: FingerChains, q16: jax.Array) -> Capsules:
             [pos[a] + sum(rot[a][b] * local[:, b] for b in range(3)) for a in range(3)], axis=-1
         )
 
+    p0, p1 = materialised((to_hand(kin.cap_a), to_hand(kin.cap_b)))
     return Capsules(
-        p0=to_hand(kin.cap_a),
-        p1=to_hand(kin.cap_b),
+        p0=p0,
+        p1=p1,
         radius=_cast(kin.cap_radius, dtype),
         finger_of=jnp.asarray(kin.cap_finger),
         link=jnp.asarray(kin.cap_link),

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp.geometry import axis_sum
 from jaxgrasp.hand import (
     FingerChains,
     chain_links,
@@ -56,9 +57,9 @@ def _dot(a, b):
 
 
 def _norm3(v):
-    """Norm over the last axis (3) written out: XLA's CPU backend hands small reductions to a
-    library call (YNNPACK) that costs ~10× the arithmetic. Shape: v (..., 3) → (...)."""
-    return jnp.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + v[..., 2] ** 2)
+    """Norm over the last axis (3), its squares added up term by term (`axis_sum`).
+    Shape: v (..., 3) → (...)."""
+    return jnp.sqrt(axis_sum(v * v))
 
 
 def _null_vector(cols):

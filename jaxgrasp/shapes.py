@@ -31,7 +31,7 @@ from scipy.optimize import nnls
 from scipy.spatial import ConvexHull, QhullError
 
 from jaxgrasp.errors import ShapeError
-from jaxgrasp.geometry import matmul, safe_norm
+from jaxgrasp.geometry import axis_max, matmul, safe_norm
 
 # A "very far" ray parameter: finite, so that masked lanes never hold inf or NaN.
 _FAR = 1e15
@@ -84,7 +84,7 @@ def safe_unit(v: jax.Array, fallback: jax.Array) -> jax.Array:
 
 def _gaps_sdf(gaps: jax.Array) -> jax.Array:
     """Signed distance to an axis-aligned box from the per-axis gaps ``|q| - half``."""
-    return safe_norm(jnp.maximum(gaps, 0.0)) + jnp.minimum(jnp.max(gaps), 0.0)
+    return safe_norm(jnp.maximum(gaps, 0.0)) + jnp.minimum(axis_max(gaps), 0.0)
 
 
 def _box_sdf(q: jax.Array, half: jax.Array) -> jax.Array:
