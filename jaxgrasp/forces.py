@@ -56,6 +56,7 @@ from jaxgrasp.closure import (
     safe_normalize,
 )
 from jaxgrasp.errors import ParameterError
+from jaxgrasp.geometry import axis_sum
 from jaxgrasp.linalg import det, orthonormal_columns, solve, solve_and_det
 
 SOLVED = 0
@@ -166,7 +167,7 @@ def _constraint_values(cone, facets, params, s):
     normal = jnp.einsum("ix,ix->i", forces, n)
     if cone == "pyramid":
         g = jax.vmap(pyramid_facets, in_axes=(0, None, None))(n, mu, facets)
-        friction = jnp.einsum("ikx,ix->ik", g, forces).reshape(-1)
+        friction = axis_sum(g * forces[:, None, :]).reshape(-1)
     else:
         tangential = safe_norm(forces - normal[:, None] * n)
         friction = (mu * normal - tangential) / jnp.sqrt(1 + mu * mu)
@@ -218,7 +219,7 @@ def _dual_active_set(table, tol, iterations, dtype):
 
     def step(st: _DualState) -> _DualState:
         a, b = table(st.s)
-        violation = b - jnp.dot(a, st.s, precision=HIGHEST)
+        violation = b - axis_sum(a * st.s)
         worst = jnp.argmax(violation).astype(jnp.int32)
         start = ~st.adding
         optimal = start & (violation[worst] <= tol)
@@ -228,19 +229,19 @@ def _dual_active_set(table, tol, iterations, dtype):
         u_p = jnp.where(start, 0.0, st.add_lam).astype(dtype)
 
         mask = st.active.astype(dtype)
-        gram = jnp.dot(st.rows, st.rows.T, precision=HIGHEST)
+        gram = axis_sum(st.rows[:, None, :] * st.rows[None, :, :])
         system = mask[:, None] * gram * mask[None, :] + jnp.diag(1 - mask)
         # Active rows are independent by construction; guard the numerically singular case
         # (no derivative passes here, so the solve may see the singular system).
-        r, system_det = solve_and_det(system, mask * jnp.dot(st.rows, a_p, precision=HIGHEST))
+        r, system_det = solve_and_det(system, mask * axis_sum(st.rows * a_p))
         r = mask * r
         independent = (jnp.abs(system_det) > eps**2) & jnp.all(jnp.isfinite(r))
         r = jnp.where(independent, r, 0.0)
-        z = a_p - jnp.dot(st.rows.T, r, precision=HIGHEST)
-        curvature = jnp.dot(z, a_p)
+        z = a_p - axis_sum(st.rows * r[:, None], axis=0)
+        curvature = axis_sum(z * a_p)
         # Three independent active rows span R^3: z is zero but for rounding.
-        primal = ~jnp.all(st.active) & (curvature > 64 * eps * jnp.dot(a_p, a_p))
-        gap = b_p - jnp.dot(a_p, st.s)
+        primal = ~jnp.all(st.active) & (curvature > 64 * eps * axis_sum(a_p * a_p))
+        gap = b_p - axis_sum(a_p * st.s)
         t_primal = jnp.where(primal, gap / jnp.where(primal, curvature, 1.0), jnp.inf)
         blocking = st.active & (r > 64 * eps)
         ratios = jnp.where(blocking, st.lam / jnp.where(blocking, r, 1.0), jnp.inf)
@@ -382,7 +383,7 @@ def contact_forces(
     dual_ok = jnp.all(jax.lax.stop_gradient(lam_kkt) >= -tol * scale)
 
     def violation(s):
-        forces = (f0 + jnp.dot(null, s, precision=HIGHEST)).reshape(3, 3)
+        forces = (f0 + axis_sum(null * s)).reshape(3, 3)
         equilibrium = jnp.maximum(
             safe_norm(jnp.sum(forces, axis=0) + w_ext[:3]),
             safe_norm(jnp.sum(jnp.cross(p - c, forces), axis=0) + w_ext[3:]) / length,
