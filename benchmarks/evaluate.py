@@ -50,6 +50,9 @@ UNCHUNKED_MAX = {"cpu": 4096}.get(jax.default_backend(), 100_000)
 CHUNK_RTOL = 1e-4  # chunked vs unchunked float fields
 CHUNK_AGREEMENT = 0.999  # fraction of each float field's elements within CHUNK_RTOL
 QP_FIELDS = ("fitness", "t1", "costs", "forces")  # compared only where the QP is solved
+#: Largest fraction of rows whose other reasons differ between chunked and unchunked runs: a
+#: test decided at its threshold by round-off (an IK residual at its tolerance).
+MAX_REASON_FLIPS = 1e-3
 #: Normalisation bounds (T_min, T_max): fixed, they change no work and skip an estimate.
 T_BOUNDS = ((0.0, 0.0, 0.0), (1.0, 0.1, 10.0))
 #: Batch of the stage breakdown (the CPU's unchunked maximum there).
@@ -161,8 +164,9 @@ def check_chunked(problem, n: int) -> dict:
 
     Each batch shape is compiled on its own, so rows are not bit-identical: float32 round-off,
     amplified by the iterative IK and QP, moves some values and decides the QP status of some
-    near-infeasible grasps. Asserted: identical feasibility, identical reasons other than the
-    QP's (``qp_infeasible``, ``qp_not_converged``; rows that differ there are counted).
+    near-infeasible grasps. Asserted: identical feasibility; the rows whose other reasons differ
+    (a test decided by round-off at its threshold) are counted by reason, at most
+    MAX_REASON_FLIPS of the rows; QP verdicts that differ are counted.
     Checked and recorded (``within``, not asserted, so that a run keeps its timings): on the
     rows with identical reasons, at least CHUNK_AGREEMENT of each float field's elements
     within CHUNK_RTOL (the QP's `QP_FIELDS` where it is solved: an infeasible QP reports its
@@ -174,7 +178,10 @@ def check_chunked(problem, n: int) -> dict:
     np.testing.assert_array_equal(whole.feasible, parts.feasible)
     qp_bits = fitness.REASON_BIT["qp_infeasible"] | fitness.REASON_BIT["qp_not_converged"]
     r_whole, r_parts = np.asarray(whole.reasons), np.asarray(parts.reasons)
-    np.testing.assert_array_equal(r_whole & ~qp_bits, r_parts & ~qp_bits)
+    flipped = (r_whole ^ r_parts) & ~qp_bits
+    reasons_differing = {name: int(np.count_nonzero(flipped & bit))
+                         for name, bit in fitness.REASON_BIT.items() if np.any(flipped & bit)}
+    assert np.count_nonzero(flipped) <= MAX_REASON_FLIPS * n, reasons_differing
     same = r_whole == r_parts
     solved = same & (np.asarray(whole.qp_status) == forces.SOLVED)
     fields = {}
@@ -190,7 +197,8 @@ def check_chunked(problem, n: int) -> dict:
         agreeing = float(close.mean()) if close.size else 1.0
         fields[name] = {"agreeing": agreeing, "within": agreeing >= CHUNK_AGREEMENT,
                         "max_relative_gap": float(np.max(gap[np.isfinite(gap)], initial=0.0))}
-    return {"qp_verdicts_differing": int(np.sum(~same)), "fields": fields,
+    return {"qp_verdicts_differing": int(np.sum(~same)), "reasons_differing": reasons_differing,
+            "fields": fields,
             "float_fields_within": all(f["within"] for f in fields.values())}
 
 
@@ -241,7 +249,8 @@ def main(argv=None) -> dict:
                        "fp32_peak_fraction", "speedup_vs_reference", "loadavg"])
     print(f"reference: {ref['evals_per_s']:.3g} grasps/s; best speedup "
           f"{best['speedup_vs_reference']:.3g}x at N = {best['batch']}; chunked == unchunked "
-          f"at N = {check_n} ({check['qp_verdicts_differing']} QP verdicts differ; least agreeing "
+          f"at N = {check_n} ({check['qp_verdicts_differing']} QP verdicts differ, other reasons "
+          f"{check['reasons_differing'] or 'none'}; least agreeing "
           f"float field {min(f['agreeing'] for f in check['fields'].values()):.4f})")
     outside = [name for name, f in check["fields"].items() if not f["within"]]
     if outside:
