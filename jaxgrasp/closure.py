@@ -21,12 +21,16 @@ Three point contacts with friction at non-collinear points ``p_i`` with inward u
    We test the equivalent, exhaustive form: the edge tensions ``s`` (3,) that put each ``f_i``
    strictly inside its wedge form a polyhedral cone ``{s : R s > 0}`` cut out by 6 half-spaces
    (two edges per wedge), and the grasp is force-closure iff that cone has an interior.
-3. The margin is the largest ``min_k r_k . s`` over unit ``s`` (``r_k`` the unit rows of ``R``):
-   the sine of the angular radius of the widest circular cone of edge tensions inside the
-   feasible cone, in [-1, 1], positive iff force-closure. Its maximiser has at most three active
-   rows, so it is computed exactly by enumerating the 76 candidate directions (single rows,
-   bisectors of pairs, equal-value directions of triples). When the plane misses a cone the
-   margin is ``min_i (sin(theta) - |n_i . e|)`` (negative), ``e`` the plane's unit normal.
+3. The margin is the smaller of two sines, in [-1, 1], positive iff force-closure: the planar
+   one, the largest ``min_k r_k . s`` over unit ``s`` (``r_k`` the unit rows of ``R``), i.e. the
+   sine of the angular radius of the widest circular cone of edge tensions inside the feasible
+   cone (its maximiser has at most three active rows, so it is computed exactly by enumerating
+   the 76 candidate directions: single rows, bisectors of pairs, equal-value directions of
+   triples); and the out-of-plane one, ``min_i (sin(theta) - |n_i . e|)``, ``e`` the plane's
+   unit normal, how far the contact plane is from leaving a friction cone (negative when it
+   misses one). A plane that grazes a cone leaves the planar margin of order ``sqrt`` of the
+   out-of-plane one, so the planar margin alone overstated such grasps: the planner's
+   0.01 accepted a grasp that a 0.5 % smaller friction coefficient breaks.
 
 Degenerate input (non-finite values, coincident or collinear points, zero normals,
 ``mu <= 0``) gives ``fc = False`` and ``margin = -1``.
@@ -178,5 +182,7 @@ def force_closure(p: jax.Array, n_in: jax.Array, mu: jax.Array) -> tuple[jax.Arr
     rows = safe_normalize(rows.reshape(6, 3))
     planar = _max_min_on_sphere(rows)
     cuts = jnp.all(cut_slack > 0)
-    margin = jnp.where(ok, jnp.where(cuts, planar, jnp.min(cut_slack)), -1.0).astype(dtype)
+    out_of_plane = jnp.min(cut_slack)
+    margin = jnp.where(cuts, jnp.minimum(planar, out_of_plane), out_of_plane)
+    margin = jnp.where(ok, margin, -1.0).astype(dtype)
     return margin > 0, margin

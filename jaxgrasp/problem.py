@@ -79,8 +79,9 @@ class GraspProblem:
       capsule_pairs: Shape (2, P) int, the capsule pairs of different fingers to check.
       margin: collision margin (m).
       limit_margin: how close (rad) to a joint limit a grasp may be.
-      min_closure_margin: the least force-closure margin (`closure.force_closure`, the sine of
-        the widest cone of internal forces, in [0, 1)) a holding grasp needs; 0: force closure.
+      min_closure_margin: the least force-closure margin (`closure.force_closure`: the sine of
+        the widest cone of internal forces or of the contact plane's room inside the friction
+        cones, whichever is smaller; in [0, 1)) a holding grasp needs; 0: force closure.
       ik_tol: IK success tolerance (m).
       force_config: the contact-force solver's settings (`ForceConfig`: facets, cone kind and
         iterations static; the minimum normal force f_min traced).
