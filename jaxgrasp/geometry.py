@@ -24,8 +24,12 @@ def eps(x) -> jnp.ndarray:
 SHORT_AXIS = 4
 
 
-def _terms(x: jnp.ndarray, axis: int, keepdims: bool) -> list[jnp.ndarray]:
-    return [jax.lax.index_in_dim(x, i, axis, keepdims) for i in range(x.shape[axis])]
+def _short_reduce(op, full, x, axis, keepdims):
+    """``full(x, axis)``, or ``op`` folded over the axis's entries when it is short."""
+    if x.shape[axis] > SHORT_AXIS:
+        return full(x, axis=axis, keepdims=keepdims)
+    terms = [jax.lax.index_in_dim(x, i, axis, keepdims) for i in range(x.shape[axis])]
+    return functools.reduce(op, terms[1:], terms[0])
 
 
 def axis_sum(x: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
@@ -34,18 +38,12 @@ def axis_sum(x: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndar
     XLA's CPU backend hands a small reduction to a library call (YNNPACK) that costs several
     times the arithmetic and ends the surrounding loop fusion; written-out adds stay inside it.
     """
-    if x.shape[axis] > SHORT_AXIS:
-        return jnp.sum(x, axis=axis, keepdims=keepdims)
-    terms = _terms(x, axis, keepdims)
-    return functools.reduce(jnp.add, terms[1:], terms[0])
+    return _short_reduce(jnp.add, jnp.sum, x, axis, keepdims)
 
 
 def axis_max(x: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
     """``jnp.max`` over one axis, term by term when the axis is short (see `axis_sum`)."""
-    if x.shape[axis] > SHORT_AXIS:
-        return jnp.max(x, axis=axis, keepdims=keepdims)
-    terms = _terms(x, axis, keepdims)
-    return functools.reduce(jnp.maximum, terms[1:], terms[0])
+    return _short_reduce(jnp.maximum, jnp.max, x, axis, keepdims)
 
 
 def safe_norm(v: jnp.ndarray, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:

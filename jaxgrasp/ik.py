@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp.geometry import axis_sum
+from jaxgrasp.geometry import safe_norm
 from jaxgrasp.hand import (
     FingerChains,
     chain_links,
@@ -54,12 +54,6 @@ class IKResult(NamedTuple):
 
 def _dot(a, b):
     return sum(x * y for x, y in zip(a, b, strict=True))
-
-
-def _norm3(v):
-    """Norm over the last axis (3), its squares added up term by term (`axis_sum`).
-    Shape: v (..., 3) → (...)."""
-    return jnp.sqrt(axis_sum(v * v))
 
 
 def _null_vector(cols):
@@ -240,7 +234,7 @@ def finger_ik(
     solve = lambda q0: jnp.stack(_iterate(chain, target_c, list(q0), *limits, params, iterations))
     qs = jax.vmap(solve)(seeds)
     tips = jax.vmap(lambda q: finger_tip(kin, finger, q))(qs)
-    residuals = _norm3(tips - target_c)
+    residuals = safe_norm(tips - target_c)
     solved = residuals < tol
     t3 = sum((qs[:, j] - q_mid[j]) ** 2 for j in range(qs.shape[1]))
     score = jnp.where(solved, t3, 1e3 + residuals)
@@ -254,7 +248,7 @@ def finger_ik(
     )
     q_star = jax.lax.stop_gradient(q_star)
     q = _with_implicit_derivative(kin, finger, target, q_star, lo, hi, q_mid)
-    residual = _norm3(finger_tip(kin, finger, q) - target)
+    residual = safe_norm(finger_tip(kin, finger, q) - target)
     return IKResult(q=q, residual=residual, success=residual < tol)
 
 
