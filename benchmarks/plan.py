@@ -8,13 +8,17 @@ keys: the first plan of the process pays the compiles (tracking scan, GA batch, 
 so ``compile_s`` is the first plan's time minus the median of the others (``run_s``; the
 issue's target is 5 s for the 180° rotation on the 2-core CPU). Amplitude reached, regrasps
 and gaiting steps are recorded per plan. ``--no-lookahead`` plans without the lookahead
-criterion (`PlannerConfig.lookahead`), to compare the regrasps it takes. JSON:
-``results/plan-<platform>.json`` (``plan-no-lookahead-<platform>.json``).
+criterion (`PlannerConfig.lookahead`), to compare the regrasps it takes. ``--task`` plans one
+task only. Each plan's time is split by phase (`PHASES`: the planner's compiled calls, timed
+with their results blocked on; "other" is the rest, the host-side bookkeeping), so the first
+plan's phases hold the compiles. JSON: ``results/plan-<platform>.json``
+(``plan-no-lookahead-<platform>.json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
@@ -26,6 +30,44 @@ from jaxgrasp import gaiting
 from jaxgrasp.hand import load_hand
 from jaxgrasp.objects import caps, make_object
 from jaxgrasp.problem import make_problem
+
+#: The planner's compiled calls, none calling another: the GA batches, the gait searches, the
+#: tracking scans (one grasp; many candidates ahead), the candidates' decoding and the
+#: diagnosis of a failed GA search.
+PHASES = ("_synthesize", "search_gaits", "track", "track_many", "_decode_candidates",
+          "why_infeasible")
+
+
+@contextlib.contextmanager
+def timed_phases():
+    """Within the block, the time spent in each of `PHASES` (results blocked on).
+
+    Yields a dict filled on exit: ``{phase: {"calls", "s"}}`` plus ``"total_s"`` for the block.
+    """
+    totals = {name: {"calls": 0, "s": 0.0} for name in PHASES}
+    originals = {name: getattr(gaiting, name) for name in PHASES}
+
+    def timed(name, fn):
+        def call(*args, **kwargs):
+            start = time.perf_counter()
+            out = jax.block_until_ready(fn(*args, **kwargs))
+            totals[name]["calls"] += 1
+            totals[name]["s"] += time.perf_counter() - start
+            return out
+        return call
+
+    for name, fn in originals.items():
+        setattr(gaiting, name, timed(name, fn))
+    result: dict = {}
+    start = time.perf_counter()
+    try:
+        yield result
+    finally:
+        for name, fn in originals.items():
+            setattr(gaiting, name, fn)
+        total = time.perf_counter() - start
+        result.update(totals, total_s=total,
+                      other={"calls": 0, "s": total - sum(t["s"] for t in totals.values())})
 
 
 def tasks(centre, quick: bool) -> dict:
@@ -44,6 +86,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, default=3, help="plans per task (>= 2)")
     parser.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
                         help="the planner's lookahead (compare the regrasps with and without)")
+    parser.add_argument("--task", choices=("rotate", "translate"), help="plan this task only")
     args = parser.parse_args(argv)
     hand = load_hand("lms")
     obj = make_object("cylinder", pos=hand.grasp_centre, forbidden=(caps(),))
@@ -51,25 +94,33 @@ def main(argv=None) -> dict:
     config = gaiting.PlannerConfig(lookahead=args.lookahead)
     rows = []
     for name, task in tasks(np.asarray(obj.pos), args.quick).items():
+        if args.task and task.kind != args.task:
+            continue
         plans = []
         for seed in range(max(args.seeds, 2)):
-            start = time.perf_counter()
-            plan = gaiting.plan(hand, problem, task, jax.random.key(seed), config)
+            with timed_phases() as phases:
+                plan = gaiting.plan(hand, problem, task, jax.random.key(seed), config)
             s = plan.summary
-            plans.append({"seed": seed, "wall_s": time.perf_counter() - start,
+            plans.append({"seed": seed, "wall_s": phases["total_s"],
                           "completed": s.completed, "amplitude_reached": s.amplitude_reached,
                           "regrasps": s.regrasps, "gaiting_steps": s.gaiting_steps,
-                          "failure": s.failure})
+                          "failure": s.failure, "phases": phases})
+            split = ", ".join(f"{k.strip('_')} {v['s']:.1f} s ({v['calls']})"
+                              for k, v in phases.items() if k != "total_s" and v["s"] > 0.05)
             print(f"{name} seed {seed}: {plans[-1]['wall_s']:.1f} s, "
-                  f"{'completed' if s.completed else s.failure}", flush=True)
+                  f"{'completed' if s.completed else s.failure}; {split}", flush=True)
         warm = [p["wall_s"] for p in plans[1:]]
         run_s = statistics.median(warm)
         rows.append({"task": name, "unit": task.unit, "amplitude": task.amplitude,
                      "compile_s": plans[0]["wall_s"] - run_s, "run_s": run_s,
                      "completed": sum(p["completed"] for p in plans[1:]), "of": len(warm),
                      "regrasps": statistics.median(p["regrasps"] for p in plans[1:]),
+                     **{f"{k.strip('_')}_s": statistics.median(p["phases"][k]["s"]
+                                                              for p in plans[1:])
+                        for k in (*PHASES, "other")},
                      "plans": plans})
-    print_table(rows, ["task", "compile_s", "run_s", "completed", "of", "regrasps"])
+    print_table(rows, ["task", "compile_s", "run_s", "completed", "of", "regrasps",
+                       "synthesize_s", "search_gaits_s", "track_s", "track_many_s", "other_s"])
     path = save("plan" if args.lookahead else "plan-no-lookahead",
                 {"quick": args.quick, "lookahead": args.lookahead, "rows": rows})
     print(f"saved {path}")
