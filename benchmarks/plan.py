@@ -42,17 +42,20 @@ PHASES = ("_synthesize", "search_gaits", "track", "track_many", "_decode_candida
 def timed_phases():
     """Within the block, the time spent in each of `PHASES` (results blocked on).
 
-    Yields a dict filled on exit: ``{phase: {"calls", "s"}}`` plus ``"total_s"`` for the block.
+    Yields a dict filled on exit: ``{phase: {"calls", "s", "calls_s"}}`` (``calls_s``: each
+    call's seconds, in order) plus ``"total_s"`` for the block.
     """
-    totals = {name: {"calls": 0, "s": 0.0} for name in PHASES}
+    totals = {name: {"calls": 0, "s": 0.0, "calls_s": []} for name in PHASES}
     originals = {name: getattr(gaiting, name) for name in PHASES}
 
     def timed(name, fn):
         def call(*args, **kwargs):
             start = time.perf_counter()
             out = jax.block_until_ready(fn(*args, **kwargs))
+            seconds = time.perf_counter() - start
             totals[name]["calls"] += 1
-            totals[name]["s"] += time.perf_counter() - start
+            totals[name]["s"] += seconds
+            totals[name]["calls_s"].append(seconds)
             return out
         return call
 
@@ -67,7 +70,8 @@ def timed_phases():
             setattr(gaiting, name, fn)
         total = time.perf_counter() - start
         result.update(totals, total_s=total,
-                      other={"calls": 0, "s": total - sum(t["s"] for t in totals.values())})
+                      other={"calls": 0, "s": total - sum(t["s"] for t in totals.values()),
+                             "calls_s": []})
 
 
 def tasks(centre, quick: bool) -> dict:

@@ -7,8 +7,9 @@ import os
 # starts.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 # No persistent compilation cache in the tests (the CLI, run in-process, would turn one on in
-# ~/.cache for the rest of the worker): twice a worker that had run the CLI tests computed one
-# shape's ray casts with another shape's compiled program (see docs/status.md).
+# ~/.cache for the rest of the worker): each run compiles what it tests, and a cache left by an
+# older checkout cannot hide a change. (Two wrong-program incidents once blamed on it came from
+# shape treedefs that compared equal, fixed in `shapes`; docs/status.md, session 10.)
 os.environ["JAXGRASP_CACHE"] = ""
 
 import jax  # noqa: E402

@@ -164,18 +164,21 @@ def test_spherical_cap_under_gravity_is_infeasible(cone):
 
 
 @functools.cache
-def derivative_functions(cone):
-    """Jitted (outputs, forward-mode tangent, reverse-mode grad of t1) of one grasp."""
+def derivatives(cone):
+    """One jitted program of a grasp: (outputs (10,), their forward-mode tangent along
+    `directions`, reverse-mode grad of t1); one compile instead of three (both cones' tests
+    43 -> 36 s on the 2-core CPU)."""
     config = ForceConfig(cone=cone)
 
     def outputs(args):
         sol = contact_forces(*args, config=config)
         return jnp.concatenate([sol.t1[None], sol.forces.reshape(9)])
 
-    def tangent(args, directions):
-        return jax.jvp(outputs, (args,), (directions,))[1]
+    def all_three(args, directions):
+        value, tangent = jax.jvp(outputs, (args,), (directions,))
+        return value, tangent, jax.grad(lambda a: outputs(a)[0])(args)
 
-    return jax.jit(outputs), jax.jit(tangent), jax.jit(jax.grad(lambda a: outputs(a)[0]))
+    return jax.jit(all_three)
 
 
 @pytest.mark.parametrize("cone", ["pyramid", "exact"])
@@ -187,17 +190,16 @@ def test_gradients_match_finite_differences(cone):
     rng = np.random.default_rng(2)
     h = 1e-6
     with jax.enable_x64(True):
-        outputs, tangent, grad_t1 = derivative_functions(cone)
+        derive = derivatives(cone)
         for j in np.where(ref_status == "Solved")[0][:6]:
             args = tuple(jnp.asarray(x[j], jnp.float64) for x in (p, n, mu, w_ext, c))
-            reverse = grad_t1(args)
             for k in range(4):
                 directions = tuple(jnp.asarray(rng.normal(size=np.shape(a))) if i == k
                                    else jnp.zeros_like(a) for i, a in enumerate(args))
                 moved = [tuple(a + s * d for a, d in zip(args, directions, strict=True))
                          for s in (h, -h)]
-                fd = (outputs(moved[0]) - outputs(moved[1])) / (2 * h)
-                forward = tangent(args, directions)
+                fd = (derive(moved[0], directions)[0] - derive(moved[1], directions)[0]) / (2 * h)
+                _, forward, reverse = derive(args, directions)
                 np.testing.assert_allclose(forward, fd, rtol=GRAD_RTOL,
                                            atol=GRAD_RTOL * float(jnp.max(jnp.abs(fd))))
                 np.testing.assert_allclose(jnp.sum(reverse[k] * directions[k]), forward[0],

@@ -52,11 +52,11 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, s
     assert len(s.limits) == 1 and "none (test)" in s.failure, s.failure
     amps, _, quats = gaiting.task_poses(task, cylinder_problem.obj.pos, cylinder_problem.obj.quat)
     angles = [np.degrees(amps[np.argmin(np.abs(quats - q).sum(axis=1))]) for q in tried]
-    limit = np.degrees(s.limits[0].amplitude)
-    room = int((limit - 2) // 2) // config.retreat_steps  # retreats the track leaves room for
+    limit, step = np.degrees(s.limits[0].amplitude), np.degrees(task.step)
+    room = round((limit - step) / step) // config.retreat_steps  # retreats the track allows
     assert len(tried) == min(max_retreats, room) + 1
-    np.testing.assert_allclose(np.diff([limit - 2] + angles),
-                               [0] + [-2 * config.retreat_steps] * len(angles[1:]), atol=1e-3)
+    np.testing.assert_allclose(np.diff([limit - step] + angles),
+                               [0] + [-step * config.retreat_steps] * len(angles[1:]), atol=1e-3)
     assert plan.steps[-1].kind == "track"
     assert np.degrees(plan.steps[-1].amplitude) == pytest.approx(angles[0], abs=1e-3)
     assert np.degrees(s.amplitude_reached) == pytest.approx(angles[0], abs=1e-3)
