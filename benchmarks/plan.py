@@ -4,15 +4,16 @@ Run: ``python -m benchmarks.plan [--quick]``. The LMS hand and the paper's cylin
 forbidden), the planner's defaults (`PlannerConfig`), for each task: the rotation about the
 vertical axis by 180° (``--quick``: 60°) in steps of 2°, and the 30 mm vertical translation
 (``--quick``: 10 mm) in steps of 1 mm. Each task is planned ``--seeds`` times with different
-keys: the first plan of the process pays the compiles (tracking scan, GA batch, gait search),
-so ``compile_s`` is the first plan's time minus the median of the others (``run_s``; the
-issue's target is 5 s for the 180° rotation on the 2-core CPU). Amplitude reached, regrasps
-and gaiting steps are recorded per plan. ``--no-lookahead`` plans without the lookahead
-criterion (`PlannerConfig.lookahead`), to compare the regrasps it takes. ``--task`` plans one
-task only. Each plan's time is split by phase (`PHASES`: the planner's compiled calls, timed
-with their results blocked on; "other" is the rest, the host-side bookkeeping), so the first
-plan's phases hold the compiles. JSON: ``results/plan-<platform>.json``
-(``plan-no-lookahead-<platform>.json``).
+keys: the first plan of the process pays the compiles (tracking scan, GA batch, gait search):
+``compile_s`` is the time JAX reports spending in them during that plan (tracing, lowering and
+XLA compiles, from `jax.monitoring`'s compile events), and ``run_s`` the median time of the
+other plans (the issue's target is 5 s for the 180° rotation on the 2-core CPU). Amplitude
+reached, regrasps and gaiting steps are recorded per plan. ``--no-lookahead`` plans without
+the lookahead criterion (`PlannerConfig.lookahead`), to compare the regrasps it takes.
+``--task`` plans one task only. Each plan's time is split by phase (`PHASES`: the planner's
+compiled calls, timed with their results blocked on; "other" is the rest, the host-side
+bookkeeping), so the first plan's phases hold the compiles. JSON:
+``results/plan-<platform>.json`` (``plan-no-lookahead-<platform>.json``).
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ from jaxgrasp.problem import make_problem
 #: diagnosis of a failed GA search.
 PHASES = ("_synthesize", "search_gaits", "track", "track_many", "_decode_candidates",
           "why_infeasible")
+#: `jax.monitoring` duration events of a compile: tracing, lowering, XLA.
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
 
 
 @contextlib.contextmanager
@@ -43,7 +48,8 @@ def timed_phases():
     """Within the block, the time spent in each of `PHASES` (results blocked on).
 
     Yields a dict filled on exit: ``{phase: {"calls", "s", "calls_s"}}`` (``calls_s``: each
-    call's seconds, in order) plus ``"total_s"`` for the block.
+    call's seconds, in order), ``"total_s"`` for the block and ``"compile_s"``, the seconds JAX
+    spent tracing, lowering and compiling within it (part of the phases' times).
     """
     totals = {name: {"calls": 0, "s": 0.0, "calls_s": []} for name in PHASES}
     originals = {name: getattr(gaiting, name) for name in PHASES}
@@ -59,17 +65,25 @@ def timed_phases():
             return out
         return call
 
+    compiling = [0.0]
+
+    def on_event(event, seconds, **_):
+        if event in COMPILE_EVENTS:
+            compiling[0] += seconds
+
     for name, fn in originals.items():
         setattr(gaiting, name, timed(name, fn))
+    jax.monitoring.register_event_duration_secs_listener(on_event)
     result: dict = {}
     start = time.perf_counter()
     try:
         yield result
     finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
         for name, fn in originals.items():
             setattr(gaiting, name, fn)
         total = time.perf_counter() - start
-        result.update(totals, total_s=total,
+        result.update(totals, total_s=total, compile_s=compiling[0],
                       other={"calls": 0, "s": total - sum(t["s"] for t in totals.values()),
                              "calls_s": []})
 
@@ -108,15 +122,18 @@ def main(argv=None) -> dict:
             plans.append({"seed": seed, "wall_s": phases["total_s"],
                           "completed": s.completed, "amplitude_reached": s.amplitude_reached,
                           "regrasps": s.regrasps, "gaiting_steps": s.gaiting_steps,
-                          "failure": s.failure, "phases": phases})
+                          "failure": s.failure, "compile_s": phases["compile_s"],
+                          "phases": phases})
             split = ", ".join(f"{k.strip('_')} {v['s']:.1f} s ({v['calls']})"
-                              for k, v in phases.items() if k != "total_s" and v["s"] > 0.05)
-            print(f"{name} seed {seed}: {plans[-1]['wall_s']:.1f} s, "
+                              for k, v in phases.items()
+                              if isinstance(v, dict) and v["s"] > 0.05)
+            print(f"{name} seed {seed}: {plans[-1]['wall_s']:.1f} s "
+                  f"({phases['compile_s']:.1f} s compiling), "
                   f"{'completed' if s.completed else s.failure}; {split}", flush=True)
         warm = [p["wall_s"] for p in plans[1:]]
         run_s = statistics.median(warm)
         rows.append({"task": name, "unit": task.unit, "amplitude": task.amplitude,
-                     "compile_s": plans[0]["wall_s"] - run_s, "run_s": run_s,
+                     "compile_s": plans[0]["compile_s"], "run_s": run_s,
                      "completed": sum(p["completed"] for p in plans[1:]), "of": len(warm),
                      "regrasps": statistics.median(p["regrasps"] for p in plans[1:]),
                      **{f"{k.strip('_')}_s": statistics.median(p["phases"][k]["s"]
