@@ -51,17 +51,14 @@ def timed_phases():
     call's seconds, in order), ``"total_s"`` for the block and ``"compile_s"``, the seconds JAX
     spent tracing, lowering and compiling within it (part of the phases' times).
     """
-    totals = {name: {"calls": 0, "s": 0.0, "calls_s": []} for name in PHASES}
+    calls_s = {name: [] for name in PHASES}
     originals = {name: getattr(gaiting, name) for name in PHASES}
 
     def timed(name, fn):
         def call(*args, **kwargs):
             start = time.perf_counter()
             out = jax.block_until_ready(fn(*args, **kwargs))
-            seconds = time.perf_counter() - start
-            totals[name]["calls"] += 1
-            totals[name]["s"] += seconds
-            totals[name]["calls_s"].append(seconds)
+            calls_s[name].append(time.perf_counter() - start)
             return out
         return call
 
@@ -83,8 +80,10 @@ def timed_phases():
         for name, fn in originals.items():
             setattr(gaiting, name, fn)
         total = time.perf_counter() - start
-        result.update(totals, total_s=total, compile_s=compiling[0],
-                      other={"calls": 0, "s": total - sum(t["s"] for t in totals.values()),
+        result.update({name: {"calls": len(c), "s": sum(c), "calls_s": c}
+                       for name, c in calls_s.items()})
+        result.update(total_s=total, compile_s=compiling[0],
+                      other={"calls": 0, "s": total - sum(map(sum, calls_s.values())),
                              "calls_s": []})
 
 
