@@ -95,7 +95,12 @@ class PlannerConfig:
       synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
       of force closure hold in theory only.
     window: tracking (and lookahead) steps per compiled scan.
-    ga: the GA's configuration.
+    ga: the GA's configuration: the paper's, capped at 100 generations and 64 rounds of
+      initial draws. A batch of runs lasts as long as its slowest run, and most regrasp
+      options find no feasible grasp at all: a run that has found none in 64 rounds (1,536
+      draws) gives up, and one that found some starts from those (repeated). On the 180°
+      demo (seeds 0 and 1) these caps planned as many regrasps (5 and 7) as 200 generations
+      and 256 rounds did, 2.4× and 1.8× faster (`docs/status.md`, session 14).
     """
 
     regrasp_runs: int = 2
@@ -112,7 +117,8 @@ class PlannerConfig:
     max_retreats: int = 6
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
-        default_factory=lambda: ga.GAConfig.paper().replace(max_generations=200)
+        default_factory=lambda: ga.GAConfig.paper().replace(max_generations=100,
+                                                            max_init_retries=63)
     )
 
     def __post_init__(self):
