@@ -12,7 +12,8 @@ reached, regrasps and gaiting steps are recorded per plan. ``--no-lookahead`` pl
 the lookahead criterion (`PlannerConfig.lookahead`), to compare the regrasps it takes.
 ``--task`` plans one task only. Each plan's time is split by phase (`PHASES`: the planner's
 compiled calls, timed with their results blocked on; "other" is the rest, the host-side
-bookkeeping), so the first plan's phases hold the compiles. JSON:
+bookkeeping), so the first plan's phases hold the compiles; each GA batch's runs are recorded
+too (generations, draws, feasible). JSON:
 ``results/plan-<platform>.json`` (``plan-no-lookahead-<platform>.json``).
 """
 
@@ -49,9 +50,12 @@ def timed_phases():
 
     Yields a dict filled on exit: ``{phase: {"calls", "s", "calls_s"}}`` (``calls_s``: each
     call's seconds, in order), ``"total_s"`` for the block and ``"compile_s"``, the seconds JAX
-    spent tracing, lowering and compiling within it (part of the phases' times).
+    spent tracing, lowering and compiling within it (part of the phases' times), and
+    ``"ga_batches"``: for each GA batch, in order, its runs' generations and draws
+    (`ga_batch_runs`).
     """
     calls_s = {name: [] for name in PHASES}
+    batches = []
     originals = {name: getattr(gaiting, name) for name in PHASES}
 
     def timed(name, fn):
@@ -59,6 +63,8 @@ def timed_phases():
             start = time.perf_counter()
             out = jax.block_until_ready(fn(*args, **kwargs))
             calls_s[name].append(time.perf_counter() - start)
+            if name == "_synthesize":
+                batches.append(ga_batch_runs(out[0]))
             return out
         return call
 
@@ -82,9 +88,17 @@ def timed_phases():
         total = time.perf_counter() - start
         result.update({name: {"calls": len(c), "s": sum(c), "calls_s": c}
                        for name, c in calls_s.items()})
-        result.update(total_s=total, compile_s=compiling[0],
+        result.update(total_s=total, compile_s=compiling[0], ga_batches=batches,
                       other={"calls": 0, "s": total - sum(map(sum, calls_s.values())),
                              "calls_s": []})
+
+
+def ga_batch_runs(runs) -> dict:
+    """A GA batch's runs (a `synthesis.Synthesis`, R runs): each one's generations, its draws
+    (rows evaluated) and whether it found a feasible grasp, as lists of R."""
+    return {"generations": np.asarray(runs.generations).tolist(),
+            "draws": np.asarray(runs.evaluations).tolist(),
+            "feasible": np.isfinite(np.asarray(runs.evaluation.fitness)).tolist()}
 
 
 def tasks(centre, quick: bool) -> dict:

@@ -14,6 +14,7 @@ from reference_grasp import exact_closure_margins, ferrari_canny_l1
 from jaxgrasp.geometry import quat_to_mat
 
 CONTACT_TOL = 5e-4  # m, the issue's 0.5 mm
+EDGE_ANGLE = 0.1  # rad: a surface normal this far from the fingertip centre's marks an edge
 
 
 @jax.jit
@@ -54,14 +55,30 @@ def check_joint_limits(hand, plan):
         assert np.all(qpos >= lo - 1e-6) and np.all(qpos <= hi + 1e-6), step.kind
 
 
-def check_closure(plan, shape, mu, min_margin) -> set:
+def _contact_normals(hand, shape, step, touching, points):
+    """Inward contact normals (object frame) of the touching fingertips. Shape (K, 3).
+
+    The surface normal at each contact (the sdf's gradient), except at an edge or a vertex,
+    where the surface has none and the gradient picks one face: there (the normal more than
+    `EDGE_ANGLE` from the one at the fingertip's centre, from MuJoCo C) a sphere fingertip
+    pushes along the direction of its centre, the normal at the centre's closest point.
+    """
+    tips = dict(zip(hand.finger_names, _tip_centres(hand, step.q), strict=True))
+    rot = np.asarray(quat_to_mat(step.object_quat))
+    centres = np.stack([rot.T @ (tips[f] - step.object_pos) for f in touching])
+    at_point, at_centre = (np.asarray(_normals(shape, x)) for x in (points, centres))
+    edge = np.sum(at_point * at_centre, axis=1) < np.cos(EDGE_ANGLE)
+    return -np.where(edge[:, None], at_centre, at_point)
+
+
+def check_closure(hand, plan, shape, mu, min_margin) -> set:
     """Every step with three or more contacts holds: the Ferrari–Canny ε (qhull) of all its
     contacts is positive, or 0 (the origin on the pyramids' hull) with the exact cones' margin
     of one of its three-contact grasps positive. A place step has four contacts. Force closure
     is invariant under a rigid motion of the grasp (the pyramids' ε up to their facets'
     orientation about each normal; the exact cones' margin exactly), so each set of contacts
-    is checked once, in the object frame, however many steps hold the object with it. Returns
-    the contact counts checked."""
+    is checked once, in the object frame, however many steps hold the object with it (the
+    normals of `_contact_normals`). Returns the contact counts checked."""
     checked, done = set(), set()
     for step in plan.steps:
         if not step.force_closure:
@@ -74,7 +91,7 @@ def check_closure(plan, shape, mu, min_margin) -> set:
         if key in done:
             continue
         done.add(key)
-        normals = -np.asarray(_normals(shape, points))
+        normals = _contact_normals(hand, shape, step, touching, points)
         # The pyramids are inscribed in the cones: qhull must never find the origin outside
         # their hull. With lateral contacts (horizontal normals through the axis) it lies
         # exactly on the hull's boundary (ε = ±1e-17, also at 64 facets), which proves

@@ -26,4 +26,4 @@ def test_demo_plan_checks_independently(path, lms, allegro):
     check_contacts(hand, plan)
     check_joint_limits(hand, plan)
     margin = gaiting.PlannerConfig().min_closure_margin
-    assert check_closure(plan, shape, o["mu"], margin) >= {3}, path.name
+    assert check_closure(hand, plan, shape, o["mu"], margin) >= {3}, path.name

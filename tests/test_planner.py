@@ -82,9 +82,9 @@ def test_joint_limits(lms, rotation_plan):
     check_joint_limits(lms, rotation_plan)
 
 
-def test_holding_grasps_are_force_closure_by_qhull(cylinder_problem, rotation_plan,
+def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan,
                                                    small_planner):
-    checked = check_closure(rotation_plan, cylinder_problem.obj.shape,
+    checked = check_closure(lms, rotation_plan, cylinder_problem.obj.shape,
                             float(cylinder_problem.obj.mu), small_planner.min_closure_margin)
     assert checked == {3, 4}, checked  # gait steps with four contacts are checked too
 
