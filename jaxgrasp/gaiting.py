@@ -100,7 +100,7 @@ class PlannerConfig:
       options find no feasible grasp at all: a run that has found none in 64 rounds (1,536
       draws) gives up, and one that found some starts from those (repeated). On the 180°
       demo (seeds 0 and 1) these caps planned as many regrasps (5 and 7) as 200 generations
-      and 256 rounds did, 2.4× and 1.8× faster (`docs/status.md`, session 14).
+      and 256 rounds did, 2.2× and 1.7× faster (`docs/status.md`, session 14).
     """
 
     regrasp_runs: int = 2
