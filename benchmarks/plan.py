@@ -51,8 +51,8 @@ def timed_phases():
     Yields a dict filled on exit: ``{phase: {"calls", "s", "calls_s"}}`` (``calls_s``: each
     call's seconds, in order), ``"total_s"`` for the block and ``"compile_s"``, the seconds JAX
     spent tracing, lowering and compiling within it (part of the phases' times), and
-    ``"ga_batches"``: for each GA batch, in order, its runs' generations and draws
-    (`ga_batch_runs`).
+    ``"ga_batches"``: for each GA batch, in order, its runs' generations, draws and whether
+    each found a feasible grasp (`ga_batch_runs`).
     """
     calls_s = {name: [] for name in PHASES}
     batches = []
