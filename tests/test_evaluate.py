@@ -179,8 +179,9 @@ def test_reach_follows_the_task_as_tracking_does(cylinder_problem):
     reach = np.asarray(scored.reach)
     assert horizon == 8 and reach.min() < reach.max() <= horizon, reach
     np.testing.assert_array_equal(scored.feasible, base.feasible)
+    # Two compiled programs: F's float32 round-off (F up to about 1), far below a reach step.
     np.testing.assert_allclose(np.asarray(scored.fitness) - np.asarray(base.fitness),
-                               0.7 * (1 - reach / horizon), atol=1e-5)
+                               0.7 * (1 - reach / horizon), atol=1e-4)
     lost = REASON_BIT["ik_failed"] | REASON_BIT["joint_limit"]
     for i in range(x.shape[0]):
         row = jax.tree.map(lambda a, i=i: a[i], base)
