@@ -15,6 +15,12 @@ compiled calls, timed with their results blocked on; "other" is the rest, the ho
 bookkeeping), so the first plan's phases hold the compiles; each GA batch's runs are recorded
 too (generations, draws, feasible). JSON:
 ``results/plan-<platform>.json`` (``plan-no-lookahead-<platform>.json``).
+
+``--many N`` then plans the first task's seeds 0 … N−1 in one call (`gaiting.plan_many`: their
+GA batches run as one batch) and one by one (`gaiting.plan`), in this process after the
+rows above: the first many-plan call pays its compiles (its batch has N times the rows), the
+second is timed against the plans one by one; whether each plan is the same both ways is
+recorded. JSON: ``results/plan-many-<platform>.json``.
 """
 
 from __future__ import annotations
@@ -33,11 +39,12 @@ from jaxgrasp.hand import load_hand
 from jaxgrasp.objects import caps, make_object
 from jaxgrasp.problem import make_problem
 
-#: The planner's compiled calls, none calling another: the GA batches, the gait searches, the
-#: tracking scans (one grasp; many candidates ahead), the candidates' decoding and the
-#: diagnosis of a failed GA search.
-PHASES = ("_synthesize", "search_gaits", "track", "track_many", "_decode_candidates",
-          "why_infeasible")
+#: The planner's compiled calls, none calling another, by phase name: the GA batches, the gait
+#: searches, the tracking scans (one grasp; many candidates ahead), the candidates' decoding
+#: and the diagnosis of a failed GA search.
+PHASES = {"synthesize": "_synthesize_batches", "search_gaits": "search_gaits", "track": "track",
+          "track_many": "track_many", "decode_candidates": "_decode_candidates",
+          "why_infeasible": "why_infeasible"}
 #: `jax.monitoring` duration events of a compile: tracing, lowering, XLA.
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                   "/jax/core/compile/jaxpr_to_mlir_module_duration",
@@ -56,15 +63,15 @@ def timed_phases():
     """
     calls_s = {name: [] for name in PHASES}
     batches = []
-    originals = {name: getattr(gaiting, name) for name in PHASES}
+    originals = {attr: getattr(gaiting, attr) for attr in PHASES.values()}
 
     def timed(name, fn):
         def call(*args, **kwargs):
             start = time.perf_counter()
             out = jax.block_until_ready(fn(*args, **kwargs))
             calls_s[name].append(time.perf_counter() - start)
-            if name == "_synthesize":
-                batches.append(ga_batch_runs(out[0]))
+            if name == "synthesize":  # one (runs, problems) per plan of the batch
+                batches.extend(ga_batch_runs(runs) for runs, _ in out)
             return out
         return call
 
@@ -74,8 +81,8 @@ def timed_phases():
         if event in COMPILE_EVENTS:
             compiling[0] += seconds
 
-    for name, fn in originals.items():
-        setattr(gaiting, name, timed(name, fn))
+    for name, attr in PHASES.items():
+        setattr(gaiting, attr, timed(name, originals[attr]))
     jax.monitoring.register_event_duration_secs_listener(on_event)
     result: dict = {}
     start = time.perf_counter()
@@ -83,8 +90,8 @@ def timed_phases():
         yield result
     finally:
         jax.monitoring.unregister_event_duration_listener(on_event)
-        for name, fn in originals.items():
-            setattr(gaiting, name, fn)
+        for attr, fn in originals.items():
+            setattr(gaiting, attr, fn)
         total = time.perf_counter() - start
         result.update({name: {"calls": len(c), "s": sum(c), "calls_s": c}
                        for name, c in calls_s.items()})
@@ -118,6 +125,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=True,
                         help="the planner's lookahead (compare the regrasps with and without)")
     parser.add_argument("--task", choices=("rotate", "translate"), help="plan this task only")
+    parser.add_argument("--many", type=int, default=0, metavar="N",
+                        help="then plan the first task's seeds 0..N-1 in one call and one by one")
     args = parser.parse_args(argv)
     hand = load_hand("lms")
     obj = make_object("cylinder", pos=hand.grasp_centre, forbidden=(caps(),))
@@ -137,7 +146,7 @@ def main(argv=None) -> dict:
                           "regrasps": s.regrasps, "gaiting_steps": s.gaiting_steps,
                           "failure": s.failure, "compile_s": phases["compile_s"],
                           "phases": phases})
-            split = ", ".join(f"{k.strip('_')} {v['s']:.1f} s ({v['calls']})"
+            split = ", ".join(f"{k} {v['s']:.1f} s ({v['calls']})"
                               for k, v in phases.items()
                               if isinstance(v, dict) and v["s"] > 0.05)
             print(f"{name} seed {seed}: {plans[-1]['wall_s']:.1f} s "
@@ -149,16 +158,54 @@ def main(argv=None) -> dict:
                      "compile_s": plans[0]["compile_s"], "run_s": run_s,
                      "completed": sum(p["completed"] for p in plans[1:]), "of": len(warm),
                      "regrasps": statistics.median(p["regrasps"] for p in plans[1:]),
-                     **{f"{k.strip('_')}_s": statistics.median(p["phases"][k]["s"]
+                     **{f"{k}_s": statistics.median(p["phases"][k]["s"]
                                                               for p in plans[1:])
                         for k in (*PHASES, "other")},
                      "plans": plans})
     print_table(rows, ["task", "compile_s", "run_s", "completed", "of", "regrasps",
                        "synthesize_s", "search_gaits_s", "track_s", "track_many_s", "other_s"])
-    path = save("plan" if args.lookahead else "plan-no-lookahead",
-                {"quick": args.quick, "lookahead": args.lookahead, "rows": rows})
+    payload = {"quick": args.quick, "lookahead": args.lookahead, "rows": rows}
+    if args.many:
+        name, task = next((n, t) for n, t in tasks(np.asarray(obj.pos), args.quick).items()
+                          if not args.task or t.kind == args.task)
+        payload["many"] = many_plans(hand, problem, name, task, config, args.many)
+        path = save("plan-many", payload)
+    else:
+        path = save("plan" if args.lookahead else "plan-no-lookahead", payload)
     print(f"saved {path}")
-    return {"rows": rows}
+    return payload
+
+
+def _same_plans(a, b) -> bool:
+    strip = lambda p: {**p.to_json(), "summary": {**p.to_json()["summary"],  # noqa: E731
+                                                  "planning_time_s": None}}
+    return strip(a) == strip(b)
+
+
+def many_plans(hand, problem, name, task, config, n: int) -> dict:
+    """`task` planned for seeds 0 … n−1 in one `plan_many` call (twice: the first compiles) and
+    one by one; the times, the ratio and whether every plan is the same both ways."""
+    keys = [jax.random.key(seed) for seed in range(n)]
+    runs = {}
+    for label in ("many_first", "many"):
+        with timed_phases() as phases:
+            together = gaiting.plan_many(hand, [problem] * n, [task] * n, keys, config)
+        runs[label] = {"wall_s": phases["total_s"], "compile_s": phases["compile_s"],
+                       "synthesize_s": phases["synthesize"]["s"],
+                       "ga_batches": phases["synthesize"]["calls"]}
+    start = time.perf_counter()
+    alone = [gaiting.plan(hand, problem, task, k, config) for k in keys]
+    one_by_one_s = time.perf_counter() - start
+    out = {"task": name, "plans": n, "one_by_one_s": one_by_one_s, **runs,
+           "speedup": one_by_one_s / runs["many"]["wall_s"],
+           "same_plans": [_same_plans(a, b) for a, b in zip(alone, together, strict=True)],
+           "regrasps": [p.summary.regrasps for p in together],
+           "completed": [p.summary.completed for p in together]}
+    print(f"{name}, {n} plans: one by one {one_by_one_s:.1f} s, in one call "
+          f"{runs['many']['wall_s']:.1f} s (first call {runs['many_first']['wall_s']:.1f} s, "
+          f"{runs['many_first']['compile_s']:.1f} s compiling): {out['speedup']:.2f}x; "
+          f"same plans: {out['same_plans']}", flush=True)
+    return out
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 Load a hand (`load_hand`), an object (`make_object` / `load_mesh_object`), build a
 `GraspProblem` (`make_problem`), score populations (`evaluate`), synthesise grasps with the
 paper's GA (`synthesize`, `synthesize_many`), plan manipulation tasks with regrasps and
-finger gaiting (`plan`) and run resumable parameter sweeps (`jaxgrasp.sweep.sweep`).
+finger gaiting (`plan`; many at once: `plan_many`) and run resumable parameter sweeps
+(`jaxgrasp.sweep.sweep`).
 """
 
 __version__ = "0.1.0"
@@ -11,7 +12,7 @@ __version__ = "0.1.0"
 from jaxgrasp.errors import HandModelError, JaxgraspError, ParameterError, ShapeError
 from jaxgrasp.fitness import REASONS, Evaluation, evaluate, evaluate_batch, reason_names
 from jaxgrasp.ga import GAConfig, GAResult, evolve, evolve_many, run_keys
-from jaxgrasp.gaiting import PlannerConfig, plan, rotation_task, translation_task
+from jaxgrasp.gaiting import PlannerConfig, plan, plan_many, rotation_task, translation_task
 from jaxgrasp.hand import FingerOverride, Hand, hand_summary, load_hand
 from jaxgrasp.ik import IKResult, finger_ik, hand_ik
 from jaxgrasp.memetic import MemeticConfig, MemeticSynthesis, synthesize_memetic
@@ -61,6 +62,7 @@ __all__ = [
     "make_problem",
     "object_summary",
     "plan",
+    "plan_many",
     "reason_names",
     "rotation_task",
     "run_keys",

@@ -545,7 +545,11 @@ def initial_grasp(problem, key, config: PlannerConfig, ahead=None):
     With `config.lookahead` and `ahead` (the first window of poses), the run whose best grasp
     tracks the task furthest wins (ties: fitness).
     """
-    runs, _ = _synthesize(config, key, [with_ahead(problem, config, ahead)] * N_ASSIGNMENTS)
+    return _drive(_initial_grasp(problem, key, config, ahead), config)
+
+
+def _initial_grasp(problem, key, config, ahead):
+    runs, _ = yield GABatch(key, [with_ahead(problem, config, ahead)] * N_ASSIGNMENTS)
     fit = np.asarray(runs.evaluation.fitness)
     order = np.argsort(fit, kind="stable")
     if config.lookahead and ahead is not None and np.isfinite(fit).any():
@@ -569,6 +573,70 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     Tracking runs in windows of `config.window` steps so one compiled scan serves any task.
     """
     config = config or PlannerConfig()
+    return _drive(_plan(hand, problem, task, key, config, initial), config)
+
+
+def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
+              initial=None) -> list[Plan]:
+    """Plan many tasks in one call: `plan` of every (problem, task, key), their GA batches run
+    together.
+
+    problems, tasks, keys (and `initial`, a list of `synthesis.Synthesis` or None): one per
+    plan; objects, poses, sizes, amplitudes and axes may differ. The plans advance in rounds:
+    each runs its tracking and gait searches until it needs its next GA batch, then the
+    batches of every plan still going whose problems share their static structure (hand,
+    shape kind) run as one compiled batch (`synthesis.synthesize_many` of all their runs),
+    padded to the group's number of plans (its first round's) so that every round reuses one
+    compiled program.
+    Each plan is the one `plan` makes alone (the same runs on the same keys); its
+    `planning_time_s` is the wall time from its start to its end, the other plans' rounds
+    included. On a GPU the rows of the joint batch run side by side; on a CPU the batch lasts
+    as long as its slowest run, as each plan's did.
+    """
+    config = config or PlannerConfig()
+    initial = [None] * len(problems) if initial is None else list(initial)
+    if not len(problems) == len(tasks) == len(keys) == len(initial):
+        raise ParameterError(f"plan_many: {len(problems)} problems, {len(tasks)} tasks, "
+                             f"{len(keys)} keys and {len(initial)} initial grasps: one each")
+    plans = [_plan(hand, p, t, k, config, i)
+             for p, t, k, i in zip(problems, tasks, keys, initial, strict=True)]
+    done, pending = [None] * len(plans), {}
+
+    def resume(i, answer=None):
+        try:
+            pending[i] = plans[i].send(answer)
+        except StopIteration as end:
+            done[i] = end.value
+
+    for i in range(len(plans)):
+        resume(i)
+    sizes = {}  # plans per group: its largest round so far (the first, as a rule)
+    while pending:
+        groups = {}
+        for i, request in pending.items():
+            groups.setdefault(_signature(request), []).append(i)
+        requests, pending = pending, {}
+        for signature, ids in groups.items():
+            sizes[signature] = size = max(sizes.get(signature, 0), len(ids))
+            padded = ids + ids[:1] * (size - len(ids))
+            answers = _synthesize_batches(config, [requests[i] for i in padded])
+            for i, answer in zip(ids, answers, strict=False):  # the padding's answers unused
+                resume(i, answer)
+    return done
+
+
+def _drive(steps, config):
+    """Run a planner generator alone: each `GABatch` it yields is synthesised at once."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(_synthesize_batches(config, [request])[0])
+    except StopIteration as end:
+        return end.value
+
+
+def _plan(hand, problem, task, key, config, initial):
+    """`plan` as a generator: yields each `GABatch`, is sent its (runs, batched problem)."""
     start = time.perf_counter()
     problem = problem.replace(min_closure_margin=jnp.asarray(
         max(config.min_closure_margin, float(problem.min_closure_margin)), problem.q_rest.dtype))
@@ -579,7 +647,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     home = np.asarray(problem.q_rest)
     key, sub = jax.random.split(key)
     first_window = (_window(poss, 0, config.window), _window(quats, 0, config.window))
-    syn = initial if initial is not None else initial_grasp(problem, sub, config, first_window)
+    syn = (initial if initial is not None
+           else (yield from _initial_grasp(problem, sub, config, first_window)))
     ev0 = syn.evaluation
     if not bool(ev0.feasible):
         failure = "no feasible initial grasp: " + ", ".join(fitness.reason_names(int(ev0.reasons)))
@@ -629,8 +698,8 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
             key, sub = jax.random.split(key)
             here = at_pose(problem, jnp.asarray(pos), jnp.asarray(quat))
             ahead = (_window(poss, index, config.window), _window(quats, index, config.window))
-            found = _regrasp(here, grasp, free, q_full, home, sub, config, ahead,
-                             in_place < config.max_in_place)
+            found = yield from _regrasp(here, grasp, free, q_full, home, sub, config, ahead,
+                                        in_place < config.max_in_place)
             if not isinstance(found, str) or len(tracked) <= config.retreat_steps:
                 break
             if retreat < config.max_retreats:  # no regrasp here: go back along the track
@@ -697,16 +766,38 @@ def with_ahead(problem, config: PlannerConfig, ahead):
                            reach_weight=jnp.asarray(config.reach_weight, dtype))
 
 
-def _synthesize(config: PlannerConfig, key, problems):
-    """`config.regrasp_runs` GA runs of each problem, batched (the planner's one GA batch).
+class GABatch(NamedTuple):
+    """A plan's request for its GA batch: `PlannerConfig.regrasp_runs` runs of each of
+    `problems` (a list of `GraspProblem`) on keys drawn from `key`."""
+
+    key: jax.Array
+    problems: list
+
+
+def _synthesize_batches(config: PlannerConfig, requests) -> list:
+    """The `GABatch`es of one or more plans, as one batch of GA runs.
 
     Every problem checks gait holds (`check_holds`), so the initial grasp and every regrasp
-    share one compiled batch. Returns the `Synthesis` (R, ...) and the batched problem (R, ...).
+    share one compiled batch. Returns, per request, the `Synthesis` (R, ...) of its runs and
+    their batched problem (R, ...), R = `regrasp_runs` × its problems.
     """
-    per_run = [p.replace(check_holds=True) for p in problems for _ in range(config.regrasp_runs)]
-    batched = synthesis.stack_problems(per_run)
-    keys = ga.run_keys(key, len(per_run))
-    return synthesis.synthesize_many(batched, keys, config.ga, batched_problem=True), batched
+    per_run = [[p.replace(check_holds=True) for p in r.problems
+                for _ in range(config.regrasp_runs)] for r in requests]
+    batched = synthesis.stack_problems([p for runs in per_run for p in runs])
+    keys = jnp.concatenate([ga.run_keys(r.key, len(runs))
+                            for r, runs in zip(requests, per_run, strict=True)])
+    res = synthesis.synthesize_many(batched, keys, config.ga, batched_problem=True)
+    ends = np.cumsum([len(runs) for runs in per_run])
+    return [jax.tree.map(lambda x, a=a, b=b: x[a:b], (res, batched))
+            for a, b in zip(ends - ends[0], ends, strict=True)]
+
+
+def _signature(request: GABatch):
+    """Requests with equal signatures stack into one batch: the static structure and the array
+    shapes of their problems."""
+    leaves, treedef = jax.tree.flatten(request.problems[0])
+    return treedef, len(request.problems), tuple((np.shape(x), getattr(x, "dtype", type(x)))
+                                                 for x in leaves)
 
 
 def regrasp_problems(problem, options: RegraspOptions, q_full, points, normals) -> list:
@@ -771,7 +862,7 @@ def _regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok
     normals = np.tile([0.0, 0.0, 1.0], (n_fingers, 1))
     points[grasp.fingers] = grasp.points
     normals[grasp.fingers] = grasp.normals
-    runs, problems = _synthesize(config, key, [
+    runs, problems = yield GABatch(key, [
         with_ahead(p, config, ahead)
         for p in regrasp_problems(problem, options, q_full, points, normals)])
     # Final populations and the (more diverse) feasible initial ones: (R, 2 N_pop, ...).

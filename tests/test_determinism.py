@@ -1,7 +1,8 @@
 """Determinism: the same key gives bit-identical results; saved results record versions.
 
 `evaluate` (and the key-driven bounds of `make_problem`), `synthesize`, `synthesize_many` and
-`plan` each run twice with one key on the session's cylinder problem (`test_paper` checks the
+`plan` each run twice with one key on the session's cylinder problem (and `plan_many` gives
+the plans `plan` makes) (`test_paper` checks the
 paper GA's `init_state` and `advance` on its own runs). A GA compile costs 1–3 min on the
 2-core CI machine, so the GA programs here are small or shared: `synthesize` runs the tiny GA
 of `small_planner` alone; `synthesize_many` runs it on `gaiting.N_ASSIGNMENTS` problems in the
@@ -21,6 +22,7 @@ import pytest
 import jaxgrasp
 from jaxgrasp import chromosome as chrom
 from jaxgrasp import fitness, gaiting, records, sweep, synthesis
+from jaxgrasp.errors import ParameterError
 from jaxgrasp.ga import run_keys
 from jaxgrasp.plan import Plan
 from jaxgrasp.problem import make_problem
@@ -93,6 +95,27 @@ def test_plan(plans, tmp_path):
     path = plans[0].save(tmp_path / "plan.json")
     _assert_versions(json.loads(path.read_text()))
     assert Plan.load(path).versions["jax"] == jax.__version__
+
+
+def _without_time(plan) -> dict:
+    d = plan.to_json()
+    del d["summary"]["planning_time_s"]
+    return d
+
+
+@pytest.mark.slow
+def test_plan_many_gives_each_plan_as_planned_alone(lms, cylinder_problem, small_planner, plans):
+    """Two tasks (other axes, amplitudes and keys) planned in one call, their GA batches run as
+    one batch of twice the runs: each plan is bit-identical to the one `plan` makes alone."""
+    task = gaiting.rotation_task([1, 0, 0], np.radians(8), np.asarray(cylinder_problem.obj.pos),
+                                 np.radians(2))
+    alone = gaiting.plan(lms, cylinder_problem, task, jax.random.key(5), small_planner)
+    together = gaiting.plan_many(lms, [cylinder_problem] * 2, [plans[0].task, task],
+                                 [jax.random.key(4), jax.random.key(5)], small_planner)
+    assert [_without_time(p) for p in together] == [_without_time(plans[0]),
+                                                     _without_time(alone)]
+    with pytest.raises(ParameterError, match="one each"):
+        gaiting.plan_many(lms, [cylinder_problem], [task, task], [jax.random.key(5)])
 
 
 def test_synth_and_sweep_records_carry_versions(lms, cylinder_problem, tmp_path):

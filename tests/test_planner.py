@@ -43,6 +43,7 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, s
     def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
         tried.append(np.asarray(problem.obj.quat))
         return "none (test)"
+        yield  # a generator, as `_regrasp` is (it yields its GA batch)
 
     monkeypatch.setattr(gaiting, "_regrasp", no_regrasp)
     config = dataclasses.replace(small_planner, max_retreats=max_retreats)
