@@ -12,6 +12,9 @@ import numpy as np
 
 from jaxgrasp.errors import ParameterError
 
+#: `--edge-margin`'s default on a box or a mesh (m).
+EDGE_MARGIN = 0.002
+
 _saved: list[str] = []
 
 
@@ -53,15 +56,19 @@ def build_object(args, hand):
     if pos is None:
         pos = np.asarray(hand.grasp_centre)
     kind = args.object
-    kwargs = dict(mass=args.mass, mu=args.mu, pos=pos, quat=quat)
-    if Path(kind).suffix.lower() in {".stl", ".obj", ".ply", ".off", ".glb"}:
-        return objects.load_mesh_object(kind, **kwargs)
+    mesh = Path(kind).suffix.lower() in {".stl", ".obj", ".ply", ".off", ".glb"}
+    # A contact at a box's or a mesh's edge has no well-defined normal (it slips off).
+    margin = args.edge_margin if args.edge_margin is not None else (
+        EDGE_MARGIN if mesh or kind == "box" else 0.0)
     # The paper's cylinder is grasped on its side: its end caps are forbidden (Figs. 8-11).
     forbidden = (objects.caps(),) if kind == "cylinder" else None
-    return objects.make_object(
-        kind, radius=args.radius, height=args.height, size=args.size, forbidden=forbidden,
-        **kwargs,
-    )
+    kwargs = dict(mass=args.mass, mu=args.mu, pos=pos, quat=quat, forbidden=forbidden)
+    if mesh:
+        obj = objects.load_mesh_object(kind, **kwargs)
+    else:
+        obj = objects.make_object(kind, radius=args.radius, height=args.height, size=args.size,
+                                  **kwargs)
+    return objects.add_regions(obj, objects.edges(margin)) if margin > 0 else obj
 
 
 def build_problem(args, hand, obj, **kw):

@@ -79,6 +79,17 @@ def halfspace(n: Sequence[float], d: float) -> Region:
     return Region("halfspace", (*(n / norm).tolist(), float(d) / norm))
 
 
+def edges(margin: float, min_angle: float = math.pi / 6) -> Region:
+    """Near an edge: contacts within `margin` (m) of an edge where the contact's face meets
+    another at more than `min_angle` (rad): a box's edges, a cylinder's or cup's rims, a convex
+    mesh's sharp edges (`Shape.edge_gap`). A contact at an edge has no well-defined normal and
+    slips off it; smooth shapes have no edges."""
+    if not (margin >= 0 and 0 < min_angle < math.pi):
+        raise ParameterError(f"edges needs margin >= 0 and 0 < min_angle < pi, got margin="
+                             f"{margin}, min_angle={min_angle}")
+    return Region("edges", (float(margin), math.cos(min_angle), 0.0, 0.0))
+
+
 def cup_rim(tolerance: float) -> Region:
     """A cup's rim: contacts within `tolerance` below the top (``z >= half_height - tol``)."""
     return Region("cup_rim", (float(tolerance), 0.0, 0.0, 0.0))
@@ -106,6 +117,10 @@ def _in_halfspace(shape, prm, p, n):
     return matmul(p, prm[:3]) > prm[3]
 
 
+def _in_edges(shape, prm, p, n):
+    return shape.edge_gap(p, n, prm[1]) < prm[0]
+
+
 def _in_cup_rim(shape, prm, p, n):
     return p[2] >= shape.half_height - prm[0]
 
@@ -119,6 +134,7 @@ _REGION_TESTS = {
     "band": _in_band,
     "face": _in_face,
     "halfspace": _in_halfspace,
+    "edges": _in_edges,
     "cup_rim": _in_cup_rim,
     "cup_inside": _in_cup_inside,
 }
@@ -131,7 +147,8 @@ class Forbidden:
     """Forbidden contact regions of an object.
 
     Attributes:
-      kinds: region kinds (static), one of ``caps, band, face, halfspace, cup_rim, cup_inside``.
+      kinds: region kinds (static), one of ``caps, band, face, halfspace, edges, cup_rim,
+        cup_inside``.
       params: the regions' parameters (see the region constructors). Shape: (K, 4).
     """
 
@@ -147,6 +164,14 @@ def forbidden_regions(*regions: Region, dtype=None) -> Forbidden:
     params = np.array([r.params for r in regions], dtype=float).reshape(len(regions), 4)
     return Forbidden(jnp.asarray(params, dtype or jnp.zeros(()).dtype),
                      tuple(r.kind for r in regions))
+
+
+def add_regions(obj: GraspObject, *regions: Region) -> GraspObject:
+    """`obj` with `regions` forbidden too (after its own)."""
+    extra = forbidden_regions(*regions, dtype=obj.forbidden.params.dtype)
+    both = Forbidden(jnp.concatenate([obj.forbidden.params, extra.params]),
+                     obj.forbidden.kinds + extra.kinds)
+    return dataclasses.replace(obj, forbidden=_pack_forbidden(obj.shape, both, None))
 
 
 # ----------------------------------------------------------------------------- the object

@@ -258,6 +258,22 @@ class Shape:
         """True inside or on the surface (``sdf(p) <= 0``)."""
         return self.sdf(p) <= 0
 
+    def face_planes(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The planes of the faces that meet at the shape's edges, near surface point `p`:
+        unit outward normals (K, 3) and offsets (K,) (``n . x <= d`` inside; a round side's
+        tangent plane at `p`). A smooth shape has none (K = 0)."""
+        return jnp.zeros((0, 3), _float_dtype(p)), jnp.zeros((0,), _float_dtype(p))
+
+    def edge_gap(self, p: jax.Array, n: jax.Array, cos_min: jax.Array) -> jax.Array:
+        """Distance from surface point `p` (outward normal `n`) to the nearest edge: the least
+        gap ``d_j - n_j . p`` to the planes of the faces that meet its own at an angle whose
+        cosine is below `cos_min`. Exact where faces meet square (a box, a cylinder's rims),
+        below the distance within the face elsewhere; +inf on a smooth shape. Scalar."""
+        normals, offsets = self.face_planes(p)
+        gaps = offsets - matmul(normals, p)
+        other = matmul(normals, jnp.asarray(n, normals.dtype)) < cos_min
+        return jnp.min(jnp.where(other, gaps, jnp.inf), initial=jnp.inf)
+
     def segment_distance(
         self, p0: jax.Array, p1: jax.Array, iterations: int = SEGMENT_ITERATIONS
     ) -> tuple[jax.Array, jax.Array]:
@@ -394,6 +410,11 @@ class Box(Shape):
     def sdf(self, p):
         return _box_sdf(jnp.asarray(p, _float_dtype(p, self.half_size)), self.half_size)
 
+    def face_planes(self, p):
+        eye = jnp.eye(3, dtype=_float_dtype(p, self.half_size))
+        half = jnp.asarray(self.half_size, eye.dtype)
+        return jnp.concatenate([eye, -eye]), jnp.concatenate([half, half])
+
     def volume(self):
         return 8.0 * jnp.prod(jnp.asarray(self.half_size))
 
@@ -429,6 +450,9 @@ class Cylinder(Shape):
         p = jnp.asarray(p, _float_dtype(p, self.radius))
         q = jnp.stack([safe_norm(p[:2]), p[2]])
         return _box_sdf(q, jnp.stack([self.radius, self.half_height]).astype(p.dtype))
+
+    def face_planes(self, p):
+        return _round_side_planes(p, self.radius, self.half_height)
 
     def volume(self):
         return 2.0 * jnp.pi * self.radius**2 * self.half_height
@@ -574,6 +598,15 @@ class Ellipsoid(Shape):
         return {"size": [to_json_float(2 * r) for r in np.asarray(self.radii)]}
 
 
+def _round_side_planes(p, radius, half_height):
+    """The tangent plane of a z-axis round side at `p`, and the two end planes (3 planes)."""
+    p = jnp.asarray(p, _float_dtype(p, radius))
+    radial = safe_unit(p.at[2].set(0.0), jnp.array([1.0, 0.0, 0.0]))
+    z = jnp.array([0.0, 0.0, 1.0], p.dtype)
+    h = jnp.asarray(half_height, p.dtype)
+    return jnp.stack([radial, z, -z]), jnp.stack([jnp.asarray(radius, p.dtype), h, h])
+
+
 @_shape_dataclass
 class Convex(Shape):
     """Convex polytope ``{x : n_i . x <= d_i}`` with its hull vertices and triangles.
@@ -604,6 +637,10 @@ class Convex(Shape):
         planes = jnp.asarray(self.planes)
         p = jnp.asarray(p, _float_dtype(p, planes))
         return jnp.max(matmul(planes[:, :3], p) - planes[:, 3])
+
+    def face_planes(self, p):
+        planes = jnp.asarray(self.planes, _float_dtype(p, self.planes))
+        return planes[:, :3], planes[:, 3]
 
     def _signed_tetra(self):
         tri = jnp.asarray(self.vertices)[jnp.asarray(self.faces)]  # (T, 3, 3)
@@ -669,6 +706,11 @@ class Cup(Shape):
     def floor_z(self) -> jax.Array:
         """z of the cavity floor."""
         return self.bottom - self.half_height
+
+    def face_planes(self, p):
+        """The outer cylinder's (its bottom and top rims; the rim and cavity are the cup's
+        forbidden regions)."""
+        return _round_side_planes(p, self.radius, self.half_height)
 
     def ray_cast(self, origin, direction):
         """First crossing with t >= 0 of the outer cylinder, rim, inner wall or floor."""

@@ -232,6 +232,70 @@ def test_box_face_region():
                                   [True, False, False, False])
 
 
+def _sharp_edge_distance(mesh, points, min_angle):
+    """Reference: each point's distance to the nearest mesh edge whose faces meet at more than
+    `min_angle` (trimesh's face adjacency; point-segment distances in NumPy)."""
+    sharp = mesh.face_adjacency_edges[mesh.face_adjacency_angles > min_angle]
+    a, b = mesh.vertices[sharp[:, 0]], mesh.vertices[sharp[:, 1]]
+    ab = b - a
+    t = np.clip(np.einsum("pek,ek->pe", points[:, None] - a, ab) / (ab * ab).sum(1), 0, 1)
+    closest = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None] - closest, axis=-1).min(axis=1)
+
+
+edge_gaps = jax.jit(jax.vmap(lambda s, p, n, c: s.edge_gap(p, n, c), in_axes=(None, 0, 0, None)))
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder"])
+def test_edge_gap_is_the_distance_to_the_sharp_edges(x64, kind):
+    """Where faces meet square (a box's edges, a cylinder's rims), `edge_gap` is the distance
+    to the nearest sharp edge of trimesh's mesh of the shape (a 512-gon cylinder: its side
+    facets meet at 0.7 deg, below the 30 deg threshold); the box's hull as a padded `Convex`
+    (repeated planes) gives the box's gaps."""
+    if kind == "box":
+        mesh = trimesh.creation.box(extents=(0.03, 0.04, 0.06))
+        shapes = [S.Box(jnp.array([0.015, 0.02, 0.03])),
+                  S.convex_from_points(mesh.vertices, dtype=jnp.float64)[0]]
+    else:
+        mesh = trimesh.creation.cylinder(radius=0.015, height=0.06, sections=512)
+        shapes = [S.Cylinder(jnp.asarray(0.015), jnp.asarray(0.03))]
+    points, faces = trimesh.sample.sample_surface(mesh, 400, seed=0)
+    expected = _sharp_edge_distance(mesh, points, np.radians(30))
+    for shape in shapes:
+        gap = np.asarray(edge_gaps(shape, points, mesh.face_normals[faces], np.cos(np.radians(30))))
+        np.testing.assert_allclose(gap, expected, atol=2e-6, err_msg=type(shape).__name__)
+
+
+def test_edge_gap_bounds_the_distance_on_a_polytope(x64):
+    """Faces meeting at an angle (an icosahedron's, 41.8 deg): `edge_gap` is at most the
+    distance to the nearest edge within the face, and at least sin(41.8 deg) of it."""
+    mesh = trimesh.creation.icosahedron()
+    shape = S.convex_from_points(0.02 * mesh.vertices, dtype=jnp.float64)[0]
+    points, faces = trimesh.sample.sample_surface(mesh, 400, seed=1)
+    points = 0.02 * points
+    reference = _sharp_edge_distance(trimesh.Trimesh(0.02 * mesh.vertices, mesh.faces), points,
+                                     np.radians(30))
+    gap = np.asarray(edge_gaps(shape, points, mesh.face_normals[faces], np.cos(np.radians(30))))
+    exterior = np.pi - np.arccos(-np.sqrt(5) / 3)  # 180 deg - the dihedral angle
+    assert np.all(gap <= reference + 1e-12) and np.all(gap >= np.sin(exterior) * reference - 1e-12)
+
+
+def test_edges_region_forbids_contacts_near_edges():
+    """A box's contacts within the margin of an edge are forbidden, the others not; smooth
+    shapes have no edges."""
+    box = O.make_object("box", forbidden=[O.edges(0.003)])
+    p = np.array([[0.015, 0.0, 0.0], [0.015, 0.013, 0.0], [0.015, 0.0, -0.0285],
+                  [0.0, 0.0, 0.03], [0.01, 0.0131, 0.03]])
+    n = np.array([[1.0, 0, 0], [1, 0, 0], [1, 0, 0], [0, 0, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(np.asarray(masks(box, p, n)), [False, True, True, False, True])
+    sphere = O.make_object("sphere", forbidden=[O.edges(0.003)])
+    assert not np.asarray(masks(sphere, sphere.shape.radius * n, n)).any()
+    with pytest.raises(ParameterError, match="edges needs"):
+        O.edges(-0.001)
+    cup = O.add_regions(O.make_object("cup"), O.edges(0.003))  # after the cup's own regions
+    assert cup.forbidden.kinds == ("cup_rim", "cup_inside", "edges")
+
+
 def test_region_parameters_are_traced():
     """A new band or tolerance reuses the compiled mask (kinds are static, params arrays)."""
     count = []
