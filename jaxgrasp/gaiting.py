@@ -588,9 +588,11 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     shape kind) run as one compiled batch (`synthesis.synthesize_many` of all their runs),
     padded to the group's number of plans (its first round's) so that every round reuses one
     compiled program.
-    Each plan is the one `plan` makes alone (the same runs on the same keys); its
-    `planning_time_s` is the wall time from its start to its end, the other plans' rounds
-    included. On a GPU the rows of the joint batch run side by side; on a CPU the batch lasts
+    Each plan's GA runs are those `plan` makes alone (the same problems on the same keys), so
+    its plan is the same up to floating-point round-off: XLA may compile a larger batch's
+    arithmetic in another order, and the GA's choices then part (on this CPU two small plans'
+    joint batch gave bit-identical plans, four demo plans' did not). Its `planning_time_s` is
+    the wall time from its start to its end, the other plans' rounds included. On a GPU the rows of the joint batch run side by side; on a CPU the batch lasts
     as long as its slowest run, as each plan's did.
     """
     config = config or PlannerConfig()

@@ -106,7 +106,9 @@ def _without_time(plan) -> dict:
 @pytest.mark.slow
 def test_plan_many_gives_each_plan_as_planned_alone(lms, cylinder_problem, small_planner, plans):
     """Two tasks (other axes, amplitudes and keys) planned in one call, their GA batches run as
-    one batch of twice the runs: each plan is bit-identical to the one `plan` makes alone."""
+    one batch of twice the runs: each plan is bit-identical to the one `plan` makes alone
+    (each plan gets its own runs back; at this batch size XLA's arithmetic is the same, which
+    a larger batch need not be: `plan_many`)."""
     task = gaiting.rotation_task([1, 0, 0], np.radians(8), np.asarray(cylinder_problem.obj.pos),
                                  np.radians(2))
     alone = gaiting.plan(lms, cylinder_problem, task, jax.random.key(5), small_planner)
