@@ -592,8 +592,9 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     its plan is the same up to floating-point round-off: XLA may compile a larger batch's
     arithmetic in another order, and the GA's choices then part (on this CPU two small plans'
     joint batch gave bit-identical plans, four demo plans' did not). Its `planning_time_s` is
-    the wall time from its start to its end, the other plans' rounds included. On a GPU the rows of the joint batch run side by side; on a CPU the batch lasts
-    as long as its slowest run, as each plan's did.
+    the wall time from its start to its end, the other plans' rounds included. On a GPU the
+    rows of the joint batch run side by side; on a CPU the batch costs its rows times its
+    slowest run's rounds, so joining plans does not gain there.
     """
     config = config or PlannerConfig()
     initial = [None] * len(problems) if initial is None else list(initial)
