@@ -54,7 +54,7 @@ def _add_object(p):
     p.add_argument("--pose", type=_floats(7), help="x,y,z,qw,qx,qy,qz in the hand frame")
     p.add_argument("--edge-margin", type=float,
                    help="forbid contacts within this distance (m) of a sharp edge (default: "
-                        "0.002 on a box or a mesh, none on the other shapes; 0: none)")
+                        "0.001 on a box or a mesh, none on the other shapes; 0: none)")
     p.add_argument("--fingers", help="the fingers at P1,P2,P3 (names), e.g. thumb,index,middle")
 
 

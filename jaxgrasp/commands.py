@@ -13,7 +13,7 @@ import numpy as np
 from jaxgrasp.errors import ParameterError
 
 #: `--edge-margin`'s default on a box or a mesh (m).
-EDGE_MARGIN = 0.002
+EDGE_MARGIN = 0.001
 
 _saved: list[str] = []
 
