@@ -545,7 +545,7 @@ def initial_grasp(problem, key, config: PlannerConfig, ahead=None):
     With `config.lookahead` and `ahead` (the first window of poses), the run whose best grasp
     tracks the task furthest wins (ties: fitness).
     """
-    return _drive(_initial_grasp(problem, key, config, ahead), config)
+    return _drive([_initial_grasp(problem, key, config, ahead)], config)[0]
 
 
 def _initial_grasp(problem, key, config, ahead):
@@ -573,7 +573,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     Tracking runs in windows of `config.window` steps so one compiled scan serves any task.
     """
     config = config or PlannerConfig()
-    return _drive(_plan(hand, problem, task, key, config, initial), config)
+    return _drive([_plan(hand, problem, task, key, config, initial)], config)[0]
 
 
 def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
@@ -601,19 +601,27 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     if not len(problems) == len(tasks) == len(keys) == len(initial):
         raise ParameterError(f"plan_many: {len(problems)} problems, {len(tasks)} tasks, "
                              f"{len(keys)} keys and {len(initial)} initial grasps: one each")
-    plans = [_plan(hand, p, t, k, config, i)
-             for p, t, k, i in zip(problems, tasks, keys, initial, strict=True)]
-    done, pending = [None] * len(plans), {}
+    return _drive([_plan(hand, p, t, k, config, i)
+                   for p, t, k, i in zip(problems, tasks, keys, initial, strict=True)], config)
+
+
+def _drive(steps: list, config) -> list:
+    """Run planner generators to their ends; returns what each returns.
+
+    Each round, the pending `GABatch`es of equal `_signature` run as one batch, padded to the
+    group's largest round so far (its first, as a rule): one compiled program per group.
+    """
+    done, pending = [None] * len(steps), {}
 
     def resume(i, answer=None):
         try:
-            pending[i] = plans[i].send(answer)
+            pending[i] = steps[i].send(answer)
         except StopIteration as end:
             done[i] = end.value
 
-    for i in range(len(plans)):
+    for i in range(len(steps)):
         resume(i)
-    sizes = {}  # plans per group: its largest round so far (the first, as a rule)
+    sizes = {}
     while pending:
         groups = {}
         for i, request in pending.items():
@@ -626,16 +634,6 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
             for i, answer in zip(ids, answers, strict=False):  # the padding's answers unused
                 resume(i, answer)
     return done
-
-
-def _drive(steps, config):
-    """Run a planner generator alone: each `GABatch` it yields is synthesised at once."""
-    try:
-        request = next(steps)
-        while True:
-            request = steps.send(_synthesize_batches(config, [request])[0])
-    except StopIteration as end:
-        return end.value
 
 
 def _plan(hand, problem, task, key, config, initial):

@@ -176,12 +176,15 @@ def test_reach_follows_the_task_as_tracking_does(cylinder_problem):
     ahead = gaiting.with_ahead(p, config, (poss, quats))
     horizon = ahead.ahead_pos.shape[0]
     base, scored = evaluate(p, x), evaluate(ahead, x)
+    # The same compiled program without the term (the weight is traced): F differs by it alone.
+    unweighted = evaluate(ahead.replace(reach_weight=jnp.zeros_like(ahead.reach_weight)), x)
     reach = np.asarray(scored.reach)
     assert horizon == 8 and reach.min() < reach.max() <= horizon, reach
     np.testing.assert_array_equal(scored.feasible, base.feasible)
-    # Two compiled programs: F's float32 round-off (F up to about 1), far below a reach step.
-    np.testing.assert_allclose(np.asarray(scored.fitness) - np.asarray(base.fitness),
-                               0.7 * (1 - reach / horizon), atol=1e-4)
+    np.testing.assert_array_equal(unweighted.reach, scored.reach)
+    np.testing.assert_allclose(unweighted.fitness, base.fitness, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(scored.fitness) - np.asarray(unweighted.fitness),
+                               0.7 * (1 - reach / horizon), atol=1e-5)
     lost = REASON_BIT["ik_failed"] | REASON_BIT["joint_limit"]
     for i in range(x.shape[0]):
         row = jax.tree.map(lambda a, i=i: a[i], base)
