@@ -173,7 +173,7 @@ def _with_implicit_derivative_jvp(primals, tangents):
     return q_star, _solution_derivative(kin, finger, q_star, lo, hi, q_mid) @ tangents[2]
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "restarts"))
+@functools.partial(jax.jit, static_argnames=("iterations", "restarts", "mid_seed"))
 def finger_ik(
     kin: FingerChains,
     finger,
@@ -182,6 +182,7 @@ def finger_ik(
     *,
     iterations: int = 10,
     restarts: int = 4,
+    mid_seed: bool = True,
     tol=1e-4,
     null_gain=0.5,
     null_radius=2e-5,
@@ -195,7 +196,8 @@ def finger_ik(
     ``q_mid − q`` (the paper's T3 pull), recomputed with the joints that are at a limit and
     pushing outward frozen; the step is shortened to at most ``max_step`` rad per joint and
     clipped to the limits, so ``q`` is always within them. ``restarts`` seeds from
-    `SEED_FRACTIONS` (plus ``q_init`` first, if given) run in parallel; the successful seed
+    `SEED_FRACTIONS` (plus ``q_init`` first, if given; without the first, mid-range, fraction
+    if ``mid_seed`` is False) run in parallel; the successful seed
     closest to mid-range wins (``q_init``'s result wins whenever it succeeds, for tracking),
     else the one with the smallest residual.
 
@@ -211,6 +213,8 @@ def finger_ik(
         q_init: warm start. Shape: (J,).
         iterations: DLS iterations per seed (static).
         restarts: number of `SEED_FRACTIONS` seeds (static).
+        mid_seed: whether those seeds start at the mid-range posture (static; False where
+            ``q_init`` is that posture or takes its place: no seed runs twice).
         tol: success threshold on the residual in m (traced).
     """
     target = jnp.asarray(target)
@@ -220,7 +224,7 @@ def finger_ik(
         jnp.asarray(kin.q_hi).astype(dtype)[finger],
     )
     q_mid = 0.5 * (lo + hi)
-    fractions = jnp.asarray(SEED_FRACTIONS[:restarts], dtype)
+    fractions = jnp.asarray(SEED_FRACTIONS[int(not mid_seed):][:restarts], dtype)
     fractions = jnp.concatenate(
         [fractions[:, :1], jnp.repeat(fractions[:, 1:], lo.shape[0] - 1, axis=1)], axis=1
     )

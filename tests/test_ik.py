@@ -137,3 +137,17 @@ def test_hand_ik_matches_finger_ik(lms):
     single = finger_ik(lms.kin, int(fingers[3]), jnp.asarray(targets[3], jnp.float32))
     # Batched and single are different float32 programs (fusion, FMA contraction): ~10 ulp apart.
     np.testing.assert_allclose(np.asarray(batched.q[3]), np.asarray(single.q), atol=1e-5)
+
+
+def test_mid_range_warm_start_without_the_mid_seed_runs_the_same_seeds(lms):
+    # The evaluator's IK: q_init at mid-range takes the mid-range seed's place (4 seeds, not 5).
+    fingers, targets, _ = _fk_targets(lms, N_SMALL, seed=6)
+    f, t = jnp.asarray(fingers), jnp.asarray(targets, jnp.float32)
+    q_mid = jnp.asarray(0.5 * (lms.q_lo + lms.q_hi), jnp.float32)[f]
+    # 3 iterations: short enough that the seed decides some targets
+    five = hand_ik(lms.kin, f, t, q_mid, iterations=3)
+    four = hand_ik(lms.kin, f, t, q_mid, iterations=3, restarts=3, mid_seed=False)
+    np.testing.assert_array_equal(np.asarray(four.success), np.asarray(five.success))
+    np.testing.assert_allclose(np.asarray(four.q), np.asarray(five.q), atol=1e-5)
+    mid_only = hand_ik(lms.kin, f, t, q_mid, iterations=3, restarts=0)
+    assert float(mid_only.success.mean()) < float(four.success.mean()) < 1.0
