@@ -6,7 +6,8 @@ import os
 # but runs 3-4x slower, a paper-GA generation 15x slower (`test_paper`'s run-bound programs opt
 # out). Without XLA's fusion emitters (the older loop emitters): at -O0 the evaluator and the
 # planner's GA batch compile 2x faster (8.5 -> 4.2 s, 19.9 -> 9.6 s) and run about as fast
-# (the GA batch 1.15 against 1.07 s).
+# (the GA batch 1.15 against 1.07 s); at the CLI's -O2 the evaluator runs 1.5x slower without
+# them (benchmarks/README.md), so only the tests drop them.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 "
                       "--xla_cpu_use_fusion_emitters=false")
 # No persistent compilation cache in the tests (the CLI, run in-process, would turn one on in
