@@ -21,7 +21,7 @@ import time
 from benchmarks._common import RESULTS_DIR, environment
 from jaxgrasp.records import versions, write_json
 
-SCRIPTS = ("kinematics", "qp", "evaluate", "ga", "plan")
+SCRIPTS = ("kinematics", "qp", "evaluate", "ga", "plan", "scaling")
 OUTPUT_TAIL = 4000  # characters of a failed script's output kept in the record
 
 
