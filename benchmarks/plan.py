@@ -176,12 +176,6 @@ def main(argv=None) -> dict:
     return payload
 
 
-def _same_plans(a, b) -> bool:
-    strip = lambda p: {**p.to_json(), "summary": {**p.to_json()["summary"],  # noqa: E731
-                                                  "planning_time_s": None}}
-    return strip(a) == strip(b)
-
-
 def many_plans(hand, problem, name, task, config, n: int) -> dict:
     """`task` planned for seeds 0 … n−1 in one `plan_many` call (twice: the first compiles) and
     one by one; the times, the ratio and whether every plan is the same both ways."""
@@ -198,7 +192,8 @@ def many_plans(hand, problem, name, task, config, n: int) -> dict:
     one_by_one_s = time.perf_counter() - start
     out = {"task": name, "plans": n, "one_by_one_s": one_by_one_s, **runs,
            "speedup": one_by_one_s / runs["many"]["wall_s"],
-           "same_plans": [_same_plans(a, b) for a, b in zip(alone, together, strict=True)],
+           "same_plans": [a.to_json(timed=False) == b.to_json(timed=False)
+                          for a, b in zip(alone, together, strict=True)],
            "regrasps": [p.summary.regrasps for p in together],
            "completed": [p.summary.completed for p in together]}
     print(f"{name}, {n} plans: one by one {one_by_one_s:.1f} s, in one call "

@@ -485,14 +485,21 @@ class Plan(_Record):
         object.__setattr__(self, "steps", tuple(self.steps))
         object.__setattr__(self, "versions", _frozen_json(self.versions))
 
-    def to_json(self) -> dict:
-        """The plan as JSON-ready Python values (see the module docstring for the layout)."""
+    def to_json(self, *, timed: bool = True) -> dict:
+        """The plan as JSON-ready Python values (see the module docstring for the layout).
+
+        ``timed=False`` leaves out ``summary.planning_time_s``: two runs that planned the same
+        then give equal values.
+        """
+        summary = self.summary.to_json()
+        if not timed:
+            del summary["planning_time_s"]
         return {
             "hand": self.hand,
             "object": _thawed(self.object),
             "gravity": _list(self.gravity),
             "task": self.task.to_json(),
-            "summary": self.summary.to_json(),
+            "summary": summary,
             "steps": [s.to_json() for s in self.steps],
             "versions": _thawed(self.versions),
         }

@@ -87,20 +87,13 @@ def plans(lms, cylinder_problem, small_planner):
 
 @pytest.mark.slow
 def test_plan(plans, tmp_path):
-    first, again = (p.to_json() for p in plans)
-    for d in (first, again):
-        del d["summary"]["planning_time_s"]
+    first, again = (p.to_json(timed=False) for p in plans)
+    assert "planning_time_s" in plans[0].to_json()["summary"]
     assert first == again
     assert len(plans[0].steps) > 1
     path = plans[0].save(tmp_path / "plan.json")
     _assert_versions(json.loads(path.read_text()))
     assert Plan.load(path).versions["jax"] == jax.__version__
-
-
-def _without_time(plan) -> dict:
-    d = plan.to_json()
-    del d["summary"]["planning_time_s"]
-    return d
 
 
 @pytest.mark.slow
@@ -114,8 +107,8 @@ def test_plan_many_gives_each_plan_as_planned_alone(lms, cylinder_problem, small
     alone = gaiting.plan(lms, cylinder_problem, task, jax.random.key(5), small_planner)
     together = gaiting.plan_many(lms, [cylinder_problem] * 2, [plans[0].task, task],
                                  [jax.random.key(4), jax.random.key(5)], small_planner)
-    assert [_without_time(p) for p in together] == [_without_time(plans[0]),
-                                                     _without_time(alone)]
+    assert [p.to_json(timed=False) for p in together] == [plans[0].to_json(timed=False),
+                                                          alone.to_json(timed=False)]
     with pytest.raises(ParameterError, match="one each"):
         gaiting.plan_many(lms, [cylinder_problem], [task, task], [jax.random.key(5)])
 

@@ -84,6 +84,13 @@ def test_none_contacts_and_non_finite_floats_survive():
     assert math.isnan(back.margin) and back.contacts == {"thumb": None}
 
 
+def test_untimed_json_leaves_out_only_the_planning_time():
+    plan = _plan()
+    timed, untimed = plan.to_json(), plan.to_json(timed=False)
+    assert timed["summary"].pop("planning_time_s") == 1.25
+    assert untimed == timed
+
+
 def test_required_json_keys_are_present():
     d = json.loads(json.dumps(_plan().to_json(), allow_nan=False))
     assert {"hand", "object", "gravity", "task", "summary", "steps"} <= d.keys()
