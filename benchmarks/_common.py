@@ -38,19 +38,20 @@ def environment() -> dict:
 def time_jitted(fn: Callable, *args, repeats: int = 5) -> dict:
     """Compile ``jax.jit(fn)`` for ``args`` (timed apart), then the median of ``repeats`` runs.
 
-    Returns ``{"compile_s", "run_s", "runs_s"}``; results are blocked on before the clock stops.
+    Returns ``{"compile_s", "run_s", "runs_s", "out"}`` (``out``: the result, so that callers
+    need not compile again to check it); results are blocked on before the clock stops.
     """
     jitted = jax.jit(fn)
     start = time.perf_counter()
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(*args))  # warm-up (allocations, first transfer)
+    out = jax.block_until_ready(compiled(*args))  # warm-up (allocations, first transfer)
     runs = []
     for _ in range(repeats):
         start = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         runs.append(time.perf_counter() - start)
-    return {"compile_s": compile_s, "run_s": statistics.median(runs), "runs_s": runs}
+    return {"compile_s": compile_s, "run_s": statistics.median(runs), "runs_s": runs, "out": out}
 
 
 def peak_memory() -> dict:

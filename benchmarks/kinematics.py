@@ -68,7 +68,7 @@ def run(hand_name: str, sizes: list[int], repeats: int) -> list[dict]:
             )
         ours, ref = rows[-3], rows[-2]
         ours["vs_mjx"] = ref["run_s"] / ours["run_s"]
-        success = float(jax.jit(ik)(fingers, targets).success.mean())
+        success = float(t["out"].success.mean())  # t: finger_ik's, the loop's last
         rows[-1]["success"] = success
     return rows
 

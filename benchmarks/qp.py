@@ -92,7 +92,7 @@ def run(count: int, accuracy_count: int, repeats: int) -> list[dict]:
             timing = time_jitted(solver, *args, repeats=repeats)
             print(f"{name} {np.dtype(dtype).name}: {count / timing['run_s']:.3g} problems/s",
                   file=sys.stderr, flush=True)
-            out = jax.jit(solver)(*args)
+            out = timing["out"]
         if name.startswith("qpax"):
             forces, ok = np.asarray(out[0], float), np.asarray(out[1])
         else:

@@ -30,11 +30,18 @@ import sys
 FAKE_DEVICES_FLAG = "--xla_force_host_platform_device_count"
 
 
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="N = 4096 grasps, R = 16 runs")
+    parser.add_argument("--fake-devices", type=int, default=4,
+                        help="host-platform devices on a CPU (set before jax starts)")
+    parser.add_argument("--repeats", type=int, default=5)
+    return parser
+
+
 def _fake_devices_before_jax(argv) -> None:
     """Ask XLA for host-platform devices (the CPU's), which must happen before jax starts."""
-    count = 4
-    if "--fake-devices" in argv:
-        count = int(argv[argv.index("--fake-devices") + 1])
+    count = _parser().parse_known_args(argv)[0].fake_devices
     flags = os.environ.get("XLA_FLAGS", "")
     if FAKE_DEVICES_FLAG not in flags and "jax" not in sys.modules:
         os.environ["XLA_FLAGS"] = f"{flags} {FAKE_DEVICES_FLAG}={count}".strip()
@@ -65,25 +72,21 @@ def device_counts(available: int) -> list[int]:
 
 
 def evaluator_work(problem, n: int):
-    """`(fn(batch, *params), batch, params)`: N chromosomes scored, the problem replicated.
-
-    Each device scores its rows in `lax.map` chunks of at most `UNCHUNKED_MAX` (memory)."""
+    """`(fn(batch, *params) -> fitness (N,), batch, params)`: N chromosomes scored, the problem
+    replicated. Each device scores its rows in `lax.map` chunks of at most `UNCHUNKED_MAX`."""
     x = bench_eval.population(problem, n)
     fn = lambda x, p: sharding.chunked(bench_eval.batched, x, p,
-                                       chunk_size=bench_eval.UNCHUNKED_MAX)
+                                       chunk_size=bench_eval.UNCHUNKED_MAX).fitness
     return fn, x, (problem,)
 
 
 def ga_work(problem, runs: int):
-    """`(fn, batch, params)`: R GA runs of `GENERATIONS` generations, keys sharded."""
+    """`(fn -> best fitness (R,), batch, params)`: R GA runs of `GENERATIONS` generations, keys
+    sharded."""
     config = ga.GAConfig.paper().replace(max_generations=GENERATIONS, stable_generations=0)
     keys = ga.run_keys(jax.random.key(2), runs)
-    return (lambda k, p: synthesis.synthesize_many(p, k, config)), keys, (problem,)
-
-
-def fitness_of(out) -> np.ndarray:
-    """Per-row fitness of an evaluation or of GA runs' best grasps. Shape: (N,)."""
-    return np.asarray(out.evaluation.fitness if hasattr(out, "evaluation") else out.fitness)
+    fn = lambda k, p: synthesis.synthesize_many(p, k, config).evaluation.fitness
+    return fn, keys, (problem,)
 
 
 def measure(name: str, work, counts: list[int], repeats: int) -> list[dict]:
@@ -95,7 +98,7 @@ def measure(name: str, work, counts: list[int], repeats: int) -> list[dict]:
         mesh = sharding.batch_mesh(jax.devices()[:d])
         run = lambda b, *p, mesh=mesh: sharding.sharded_map(fn, b, *p, mesh=mesh)
         timing = time_jitted(run, batch, *params, repeats=repeats)
-        fitness = fitness_of(jax.jit(run)(batch, *params))
+        fitness = np.asarray(timing["out"])
         if base_time is None:
             base_time, base_fitness = timing["run_s"], fitness
         ok, base_ok = np.isfinite(fitness), np.isfinite(base_fitness)
@@ -112,12 +115,7 @@ def measure(name: str, work, counts: list[int], repeats: int) -> list[dict]:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="N = 4096 grasps, R = 16 runs")
-    parser.add_argument("--fake-devices", type=int, default=4,
-                        help="host-platform devices on a CPU (set before jax starts)")
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args(argv)
+    args = _parser().parse_args(argv)
     cpu = jax.default_backend() == "cpu"
     n = 4096 if args.quick or cpu else 1 << 20
     runs = 16 if args.quick else (64 if cpu else 10_000)

@@ -216,10 +216,9 @@ def evaluate_contacts(
     # chromosomes): that finger aims at the object's origin instead (the grasp fails anyway).
     targets = jnp.where(contacts.hit[:, None], targets, obj.pos)
     # Without q_init, q0 is the mid-range seed (or a kept role's posture in its place): the
-    # restarts skip it, so that no seed runs twice.
-    seeding = dict(restarts=3, mid_seed=False) if q_init is None else {}
+    # restarts leave theirs out, so that no seed runs twice.
     solve = jax.vmap(lambda f, t, q0: ik.finger_ik(kin, f, t, q0, iterations=problem.ik_iterations,
-                                                   tol=problem.ik_tol, **seeding))
+                                                   tol=problem.ik_tol, mid_seed=q_init is not None))
     q0 = q_mid if q_init is None else q_init
     q0 = jnp.where(problem.kept[:, None], problem.q_rest[fingers], q0)
     sol = solve(fingers, targets, q0)

@@ -196,8 +196,8 @@ def finger_ik(
     ``q_mid − q`` (the paper's T3 pull), recomputed with the joints that are at a limit and
     pushing outward frozen; the step is shortened to at most ``max_step`` rad per joint and
     clipped to the limits, so ``q`` is always within them. ``restarts`` seeds from
-    `SEED_FRACTIONS` (plus ``q_init`` first, if given; without the first, mid-range, fraction
-    if ``mid_seed`` is False) run in parallel; the successful seed
+    `SEED_FRACTIONS` (plus ``q_init`` first, if given; less the first, mid-range, one if
+    ``mid_seed`` is False) run in parallel; the successful seed
     closest to mid-range wins (``q_init``'s result wins whenever it succeeds, for tracking),
     else the one with the smallest residual.
 
@@ -213,8 +213,8 @@ def finger_ik(
         q_init: warm start. Shape: (J,).
         iterations: DLS iterations per seed (static).
         restarts: number of `SEED_FRACTIONS` seeds (static).
-        mid_seed: whether those seeds start at the mid-range posture (static; False where
-            ``q_init`` is that posture or takes its place: no seed runs twice).
+        mid_seed: whether those seeds include the first, the mid-range posture (static;
+            False where ``q_init`` is that posture or takes its place: no seed runs twice).
         tol: success threshold on the residual in m (traced).
     """
     target = jnp.asarray(target)
@@ -224,7 +224,7 @@ def finger_ik(
         jnp.asarray(kin.q_hi).astype(dtype)[finger],
     )
     q_mid = 0.5 * (lo + hi)
-    fractions = jnp.asarray(SEED_FRACTIONS[int(not mid_seed):][:restarts], dtype)
+    fractions = jnp.asarray(SEED_FRACTIONS[:restarts][int(not mid_seed):], dtype)
     fractions = jnp.concatenate(
         [fractions[:, :1], jnp.repeat(fractions[:, 1:], lo.shape[0] - 1, axis=1)], axis=1
     )

@@ -146,7 +146,7 @@ def test_mid_range_warm_start_without_the_mid_seed_runs_the_same_seeds(lms):
     q_mid = jnp.asarray(0.5 * (lms.q_lo + lms.q_hi), jnp.float32)[f]
     # 3 iterations: short enough that the seed decides some targets
     five = hand_ik(lms.kin, f, t, q_mid, iterations=3)
-    four = hand_ik(lms.kin, f, t, q_mid, iterations=3, restarts=3, mid_seed=False)
+    four = hand_ik(lms.kin, f, t, q_mid, iterations=3, mid_seed=False)
     np.testing.assert_array_equal(np.asarray(four.success), np.asarray(five.success))
     np.testing.assert_allclose(np.asarray(four.q), np.asarray(five.q), atol=1e-5)
     mid_only = hand_ik(lms.kin, f, t, q_mid, iterations=3, restarts=0)
