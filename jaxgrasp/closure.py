@@ -38,6 +38,7 @@ Degenerate input (non-finite values, coincident or collinear points, zero normal
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax
@@ -45,20 +46,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp.geometry import safe_norm
+from jaxgrasp.hand import cross
 
 HIGHEST = jax.lax.Precision.HIGHEST
 
 _EDGES = ((0, 1), (0, 2), (1, 2))  # edge k joins contacts _EDGES[k]; tension s[k] squeezes it
-
-def _selector(groups) -> np.ndarray:
-    """One-hot rows picking each group's k-th member: shape (k, len(groups), 6)."""
-    groups = np.array(groups)
-    return np.stack([np.eye(6)[groups[:, k]] for k in range(groups.shape[1])])
-
-
-# Selections as constant matrices (cheaper to compile than gathers).
-_PAIRS = _selector(list(itertools.combinations(range(6), 2)))  # (2, 15, 6)
-_TRIPLES = _selector(list(itertools.combinations(range(6), 3)))  # (3, 20, 6)
 
 
 def safe_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
@@ -142,18 +134,38 @@ def friction_wedges(
 def _max_min_on_sphere(rows: jax.Array) -> jax.Array:
     """``max_{|s|=1} min_k rows[k] . s`` for unit rows, by enumerating active sets.
 
+    The 76 candidates are the rows, the bisectors of pairs and the equal-value directions of
+    triples, each with its opposite (``min_k -c . r_k = -max_k c . r_k``: one set of dots
+    serves both). Scalar form, elementwise under vmap: one loop instead of a batch of tiny
+    matrix products (the CPU's library call for those took 8 % of the evaluator).
+
     Args:
       rows: unit vectors. Shape: (6, 3).
     """
-    pairs, triples = (jnp.asarray(x, rows.dtype) for x in (_PAIRS, _TRIPLES))  # float32 stays
-    pair_dirs = safe_normalize(jnp.dot(pairs[0] + pairs[1], rows, precision=HIGHEST))
-    # Equal values on a triple: s is orthogonal to r_a - r_b and r_a - r_c.
-    a, b, c = (jnp.dot(pick, rows, precision=HIGHEST) for pick in triples)
-    equal_dirs = safe_normalize(jnp.cross(a - b, a - c))
-    candidates = jnp.concatenate([rows, pair_dirs, -pair_dirs, equal_dirs, -equal_dirs])
-    valid = jnp.any(candidates != 0, axis=-1)
-    values = jnp.min(jnp.dot(candidates, rows.T, precision=HIGHEST), axis=-1)
-    return jnp.max(jnp.where(valid, values, -1.0))
+    tiny = jnp.finfo(rows.dtype).tiny
+    r = [tuple(rows[k, i] for i in range(3)) for k in range(rows.shape[0])]
+    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+    sub = lambda u, v: tuple(x - y for x, y in zip(u, v, strict=True))
+
+    def unit(x):  # (direction, whether it is one): zero vectors are no candidates
+        sq = dot(x, x)
+        ok = sq > tiny
+        inv = 1 / jnp.sqrt(jnp.where(ok, sq, 1))
+        return tuple(jnp.where(ok, c * inv, 0) for c in x), ok
+
+    candidates = [(c, jnp.ones((), bool), False) for c in r]  # (direction, valid, both signs)
+    for a, b in itertools.combinations(range(len(r)), 2):
+        candidates.append((*unit(tuple(x + y for x, y in zip(r[a], r[b], strict=True))), True))
+    for a, b, c in itertools.combinations(range(len(r)), 3):
+        # Equal values on a triple: s is orthogonal to r_a - r_b and r_a - r_c.
+        candidates.append((*unit(cross(sub(r[a], r[b]), sub(r[a], r[c]))), True))
+    best = jnp.full((), -1.0, rows.dtype)
+    for direction, valid, both in candidates:
+        dots = [dot(direction, row) for row in r]
+        best = jnp.where(valid, jnp.maximum(best, functools.reduce(jnp.minimum, dots)), best)
+        if both:
+            best = jnp.where(valid, jnp.maximum(best, -functools.reduce(jnp.maximum, dots)), best)
+    return best
 
 
 def force_closure(p: jax.Array, n_in: jax.Array, mu: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -174,6 +174,20 @@ def _constraint_values(cone, facets, params, s):
     return jnp.concatenate([friction, normal - f_min])
 
 
+def _pyramid_rows(facets, params):
+    """The pyramid's constraints as half-spaces ``a . s >= b`` (those of `_constraint_values`,
+    in its order), formed directly: (K, 3), (K,). Shape-(3, 3) products written out: the
+    linearisation's transposes and concatenates cost the CPU a third of the QP's setup."""
+    f0, null, n, mu, f_min = params
+    g = jax.vmap(pyramid_facets, in_axes=(0, None, None))(n, mu, facets)  # (3, facets, 3)
+    blocks, f0 = null.reshape(3, 3, 3), f0.reshape(3, 3)  # contact, xyz, tension
+    friction = axis_sum(g[:, :, :, None] * blocks[:, None], axis=2)  # (3, facets, 3)
+    normal = axis_sum(n[:, :, None] * blocks, axis=1)  # (3, 3)
+    a = jnp.concatenate([friction.reshape(-1, 3), normal])
+    b = -jnp.concatenate([axis_sum(g * f0[:, None, :]).reshape(-1), axis_sum(n * f0) - f_min])
+    return a, b
+
+
 def _linearise(values, s):
     """Half-spaces ``a . s' >= b`` of the linearisation of ``values`` at ``s``: (K, 3), (K,)."""
     c, jvp = jax.linearize(values, s)
@@ -366,8 +380,8 @@ def contact_forces(
     params = (f0, null, n_in, mu, f_min)
     fixed = jax.lax.stop_gradient(params)
     zero = jnp.zeros(3, dtype)
-    if config.cone == "pyramid":  # fixed rows: linearise once; the active set is exact
-        rows = _linearise(partial(values, fixed), zero)
+    if config.cone == "pyramid":  # fixed rows; the active set is exact
+        rows = _pyramid_rows(config.facets, fixed)
         table = lambda s: rows
         newton_steps, identify_tol = 1, tol
     else:  # cutting planes only need to find the active set; Newton converges on it

@@ -1008,10 +1008,12 @@ def link_capsules(kin: FingerChains, q16: jax.Array) -> Capsules:
     def to_hand(local):
         local = _cast(local, dtype)
         return jnp.stack(
-            [pos[a] + sum(rot[a][b] * local[:, b] for b in range(3)) for a in range(3)], axis=-1
+            [pos[a] + sum(rot[a][b] * local[:, b] for b in range(3)) for a in range(3)]
         )
 
-    p0, p1 = materialised((to_hand(kin.cap_a), to_hand(kin.cap_b)))
+    # Stored component-major (3, K) and transposed after: a stack along the short last axis
+    # costs the CPU a select per element, and the consumers read one component at a time.
+    p0, p1 = (x.T for x in materialised((to_hand(kin.cap_a), to_hand(kin.cap_b))))
     return Capsules(
         p0=p0,
         p1=p1,
