@@ -61,12 +61,11 @@ GRASP_CENTRE_SITE = "grasp_centre"
         "cap_a",
         "cap_b",
         "cap_radius",
-        "cap_frame",
         "cap_finger",
         "cap_link",
         "cap_is_tip",
     ],
-    meta_fields=["n_fingers", "n_joints"],
+    meta_fields=["cap_frame", "n_fingers", "n_joints"],
 )
 @dataclasses.dataclass(frozen=True)
 class FingerChains:
@@ -93,8 +92,9 @@ class FingerChains:
     """Second segment end of each capsule in its frame. Shape: (K, 3)."""
     cap_radius: np.ndarray
     """Capsule radii. Shape: (K,)."""
-    cap_frame: np.ndarray
-    """Frame of each capsule: ``f * (J + 1) + link + 1`` (link -1: the hand frame). Shape: (K,)."""
+    cap_frame: tuple[int, ...]
+    """Frame of each capsule: ``f * (J + 1) + link + 1`` (link -1: the hand frame); K ints, static
+    (the hand's structure: kernels index with it at trace time, no gather)."""
     cap_finger: np.ndarray
     """Finger of each capsule, -1 for the palm. Shape: (K,)."""
     cap_link: np.ndarray
@@ -589,7 +589,7 @@ def _build_chains(
         cap_a=a.astype(np.float64),
         cap_b=b.astype(np.float64),
         cap_radius=r.astype(np.float64),
-        cap_frame=frame.astype(np.int32),
+        cap_frame=tuple(int(x) for x in frame),
         cap_finger=finger.astype(np.int32),
         cap_link=link.astype(np.int32),
         cap_is_tip=tip.astype(bool),
@@ -998,8 +998,9 @@ def link_capsules(kin: FingerChains, q16: jax.Array) -> Capsules:
     ones = jnp.ones(kin.n_fingers, dtype)
 
     def per_capsule(base, values):  # frame f (J+1) + link + 1 of each capsule, scalar form
-        frames = jnp.stack([base * ones, *values], axis=1).reshape(-1)
-        return frames[kin.cap_frame]
+        frames = [divmod(k, kin.n_joints + 1) for k in kin.cap_frame]
+        return jnp.stack([base * ones[f] if link == 0 else values[link - 1][f]
+                          for f, link in frames])
 
     rot = [[per_capsule(hand_rot[a][b], [r[a][b] for r in links.rot]) for b in range(3)]
            for a in range(3)]
