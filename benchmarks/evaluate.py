@@ -44,9 +44,11 @@ from jaxgrasp.sharding import chunked
 #: Dense fp32 peak (FLOP/s, no tensor cores) by device kind substring.
 FP32_PEAK = {"H100": 67e12, "H200": 67e12}
 #: Largest batch run as one vmap; larger ones run in equal chunks of at most this size. On the
-#: CPU an unchunked batch of 1e4 once hung in XLA (threads idle in futex waits; jax 0.10.2; it
-#: ran after the IK and clearance rewrite, but the bound stays), 4096 did not.
-UNCHUNKED_MAX = {"cpu": 4096}.get(jax.default_backend(), 100_000)
+#: CPU an unchunked batch of 1e4 once hung in XLA (threads idle in futex waits; jax 0.10.2,
+#: sessions ago, before the IK and clearance rewrite) and the bound was 4096 until session 17:
+#: 1e4 has run unchunked since (dozens of runs), while `lax.map` chunks cost the CPU a quarter
+#: of the rate (4.4e4 against 5.8e4 evaluations/s at 1e4, one process, same grasps).
+UNCHUNKED_MAX = {"cpu": 10_000}.get(jax.default_backend(), 100_000)
 CHUNK_RTOL = 1e-4  # chunked vs unchunked float fields
 CHUNK_AGREEMENT = 0.999  # fraction of each float field's elements within CHUNK_RTOL
 QP_FIELDS = ("fitness", "t1", "costs", "forces")  # compared only where the QP is solved
