@@ -379,7 +379,6 @@ def contact_forces(
     values = partial(_constraint_values, config.cone, config.facets)
     params = (f0, null, n_in, mu, f_min)
     fixed = jax.lax.stop_gradient(params)
-    zero = jnp.zeros(3, dtype)
     if config.cone == "pyramid":  # fixed rows; the active set is exact
         rows = _pyramid_rows(config.facets, fixed)
         table = lambda s: rows

@@ -995,12 +995,10 @@ def link_capsules(kin: FingerChains, q16: jax.Array) -> Capsules:
     q, dtype = _per_finger(kin, q16), jnp.asarray(q16).dtype
     links = jax.vmap(lambda f, qf: fused(_links(kin, f, qf)))(jnp.arange(kin.n_fingers), q)
     hand_rot, hand_pos = _identity_frame(dtype)
-    ones = jnp.ones(kin.n_fingers, dtype)
+    frames = [divmod(k, kin.n_joints + 1) for k in kin.cap_frame]  # (finger, link + 1)
 
-    def per_capsule(base, values):  # frame f (J+1) + link + 1 of each capsule, scalar form
-        frames = [divmod(k, kin.n_joints + 1) for k in kin.cap_frame]
-        return jnp.stack([base * ones[f] if link == 0 else values[link - 1][f]
-                          for f, link in frames])
+    def per_capsule(base, values):  # each capsule's frame entry, scalar form
+        return jnp.stack([base if link == 0 else values[link - 1][f] for f, link in frames])
 
     rot = [[per_capsule(hand_rot[a][b], [r[a][b] for r in links.rot]) for b in range(3)]
            for a in range(3)]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from reference_grasp import cone_edges, grasp_matrix, min_norm_forces, sample_grasps
 
+from jaxgrasp import forces
 from jaxgrasp.errors import ParameterError
 from jaxgrasp.forces import (
     DEGENERATE,
@@ -112,6 +113,23 @@ def test_paper_cylinder_forces(cone, dtype):
         assert sol.forces.dtype == dtype and int(sol.status[0]) == SOLVED
         np.testing.assert_allclose(np.linalg.norm(sol.forces[0], axis=-1), expected, rtol=1e-5)
         np.testing.assert_allclose(expected, 0.2068, atol=1e-4)
+
+
+@pytest.mark.x64
+def test_pyramid_rows_are_the_linearised_constraints():
+    """The pyramid's half-spaces, formed directly, are the linearisation of its constraints."""
+    p, n, mu, w_ext, c, f_min = (x[::60] for x in random_instances())
+    with jax.enable_x64(True):
+        for args in zip(p, n / np.linalg.norm(n, axis=-1, keepdims=True), mu, w_ext, c, f_min,
+                        strict=True):
+            p_i, n_i, mu_i, w_i, c_i, f_min_i = (jnp.asarray(x, jnp.float64) for x in args)
+            f0, null, _ = forces._equilibrium_set(p_i, w_i, c_i)
+            params = (f0, null, n_i, mu_i, f_min_i)
+            values = functools.partial(forces._constraint_values, "pyramid", 8, params)
+            a, b = forces._pyramid_rows(8, params)
+            a_ref, b_ref = forces._linearise(values, jnp.zeros(3, jnp.float64))
+            np.testing.assert_allclose(a, a_ref, atol=1e-12)
+            np.testing.assert_allclose(b, b_ref, atol=1e-12)
 
 
 @pytest.mark.parametrize("cone", ["pyramid", "exact"])
