@@ -98,10 +98,10 @@ def xla_flops(fn, *args) -> float:
     return float((cost or {}).get("flops", float("nan")))
 
 
-def measure(problem, n: int, repeats: int) -> dict:
+def measure(problem, n: int, repeats: int, chunk_max: int = UNCHUNKED_MAX) -> dict:
     """Compile and run times, rate, FLOPs and memory of one batch size."""
     x = population(problem, n)
-    chunk = None if n <= UNCHUNKED_MAX else -(-n // -(-n // UNCHUNKED_MAX))  # least padding
+    chunk = None if n <= chunk_max else -(-n // -(-n // chunk_max))  # least padding
     fn = evaluator(chunk)
     rows = chunk or n  # a lax.map body counts once: estimate on one unchunked chunk
     flops = xla_flops(evaluator(None), problem, x[:rows]) * n / rows
@@ -229,14 +229,19 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="N up to 1e4, 100 reference grasps")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--sizes", type=lambda s: [int(float(v)) for v in s.split(",")],
+                        help="batch sizes, e.g. 1e3,1e6 (default 1e2 ... 1e4 quick, 1e6 full)")
+    parser.add_argument("--chunk-max", type=int, default=UNCHUNKED_MAX,
+                        help=f"largest unchunked batch (default {UNCHUNKED_MAX} here)")
     args = parser.parse_args(argv)
     fresh_compilation_cache()
-    sizes = [100, 1_000, 10_000] if args.quick else [100, 1_000, 10_000, 100_000, 1_000_000]
+    sizes = args.sizes or ([100, 1_000, 10_000] if args.quick
+                           else [100, 1_000, 10_000, 100_000, 1_000_000])
     hand = load_hand("lms")
     problem = cylinder_problem(hand)
     rows = []
     for n in sizes:
-        rows.append(measure(problem, n, args.repeats))
+        rows.append(measure(problem, n, args.repeats, args.chunk_max))
         print(f"N = {n}: compile {rows[-1]['compile_s']:.1f} s, "
               f"{rows[-1]['evals_per_s']:.3g} evaluations/s", flush=True)
     stages = stage_times(problem, min(STAGE_N, max(sizes)), args.repeats)
@@ -258,7 +263,8 @@ def main(argv=None) -> dict:
     if outside:
         print(f"WARNING: fewer than {CHUNK_AGREEMENT} of {outside} within {CHUNK_RTOL} "
               "between chunked and unchunked batches")
-    payload = {"quick": args.quick, "versions": versions(), "problem": "cylinder, LMS, float32",
+    payload = {"quick": args.quick, "chunk_max": args.chunk_max, "versions": versions(),
+               "problem": "cylinder, LMS, float32",
                "rows": rows, "stages": stages, "reference": ref,
                "chunked_check": {"batch": check_n, "chunks": 4, "rtol": CHUNK_RTOL, **check}}
     print(f"saved {save('evaluate', payload)}")

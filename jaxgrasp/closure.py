@@ -131,41 +131,88 @@ def friction_wedges(
     return safe_normalize(jnp.stack([lower, upper], axis=1)), sin_theta - jnp.abs(off_plane)
 
 
+def _candidate_table(n_rows: int) -> np.ndarray:
+    """Row indices ``(a, b, c)`` of each candidate direction of `_max_min_on_sphere`.
+
+    ``(a, a, a)``: row ``a``; ``(a, b, b)``: the bisector of rows ``a < b``; ``(a, b, c)``,
+    ``a < b < c``: the equal-value direction of a triple. Shape: (C, 3) int.
+    """
+    singles = [(a, a, a) for a in range(n_rows)]
+    pairs = [(a, b, b) for a, b in itertools.combinations(range(n_rows), 2)]
+    return np.array(singles + pairs + list(itertools.combinations(range(n_rows), 3)))
+
+
+def _candidate(ra, rb, rc, pair, triple):
+    """The unnormalised candidate direction of rows ``ra, rb, rc``: ``ra`` (a row), ``ra + rb``
+    (``pair``, a bisector) or ``(ra − rb) × (ra − rc)`` (``triple``). Shapes: (3,) each."""
+    x = jnp.where(pair, ra + rb, ra)
+    return jnp.where(triple, jnp.cross(ra - rb, ra - rc), x)
+
+
+def _max_min_scalar(rows: jax.Array, track: bool):
+    """`_max_min_on_sphere`'s value; with ``track`` also the winning candidate's index in
+    `_candidate_table` (-1 where none is valid) and sign (-1: its opposite won)."""
+    tiny = jnp.finfo(rows.dtype).tiny
+    r = [tuple(rows[k, i] for i in range(3)) for k in range(rows.shape[0])]
+    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+    sub = lambda u, v: tuple(x - y for x, y in zip(u, v, strict=True))
+    best = jnp.full((), -1.0, rows.dtype)
+    which, sign = jnp.full((), -1, jnp.int32), jnp.ones((), rows.dtype)
+    for j, (a, b, c) in enumerate(_candidate_table(len(r))):
+        if a == b:  # a unit row: always a candidate, and its opposite never wins
+            direction, valid, signs = r[a], jnp.ones((), bool), (1.0,)
+        else:  # zero vectors are no candidates
+            x = (tuple(u + v for u, v in zip(r[a], r[b], strict=True)) if b == c
+                 else cross(sub(r[a], r[b]), sub(r[a], r[c])))
+            sq = dot(x, x)
+            valid = sq > tiny
+            inv = 1 / jnp.sqrt(jnp.where(valid, sq, 1))
+            direction, signs = tuple(jnp.where(valid, v * inv, 0) for v in x), (1.0, -1.0)
+        dots = [dot(direction, row) for row in r]
+        for s in signs:
+            value = functools.reduce(jnp.minimum, dots) if s > 0 else -functools.reduce(
+                jnp.maximum, dots)
+            if track:
+                wins = valid & (value > best)
+                which, sign = jnp.where(wins, j, which), jnp.where(wins, s, sign)
+            best = jnp.where(valid, jnp.maximum(best, value), best)
+    return (best, which, sign) if track else best
+
+
+@jax.custom_jvp
 def _max_min_on_sphere(rows: jax.Array) -> jax.Array:
     """``max_{|s|=1} min_k rows[k] . s`` for unit rows, by enumerating active sets.
 
     The 76 candidates are the rows, the bisectors of pairs and the equal-value directions of
     triples, each with its opposite (``min_k -c . r_k = -max_k c . r_k``: one set of dots
     serves both). Scalar form, elementwise under vmap: one loop instead of a batch of tiny
-    matrix products (the CPU's library call for those took 8 % of the evaluator).
+    matrix products (the CPU's library call for those took 8 % of the evaluator). The
+    derivative is the winning candidate's, by a custom JVP (differentiating the select chains
+    took XLA over a minute to compile).
 
     Args:
       rows: unit vectors. Shape: (6, 3).
     """
-    tiny = jnp.finfo(rows.dtype).tiny
-    r = [tuple(rows[k, i] for i in range(3)) for k in range(rows.shape[0])]
-    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-    sub = lambda u, v: tuple(x - y for x, y in zip(u, v, strict=True))
+    return _max_min_scalar(rows, track=False)
 
-    def unit(x):  # (direction, whether it is one): zero vectors are no candidates
-        sq = dot(x, x)
-        ok = sq > tiny
-        inv = 1 / jnp.sqrt(jnp.where(ok, sq, 1))
-        return tuple(jnp.where(ok, c * inv, 0) for c in x), ok
 
-    candidates = [(c, jnp.ones((), bool), False) for c in r]  # (direction, valid, both signs)
-    for a, b in itertools.combinations(range(len(r)), 2):
-        candidates.append((*unit(tuple(x + y for x, y in zip(r[a], r[b], strict=True))), True))
-    for a, b, c in itertools.combinations(range(len(r)), 3):
-        # Equal values on a triple: s is orthogonal to r_a - r_b and r_a - r_c.
-        candidates.append((*unit(cross(sub(r[a], r[b]), sub(r[a], r[c]))), True))
-    best = jnp.full((), -1.0, rows.dtype)
-    for direction, valid, both in candidates:
-        dots = [dot(direction, row) for row in r]
-        best = jnp.where(valid, jnp.maximum(best, functools.reduce(jnp.minimum, dots)), best)
-        if both:
-            best = jnp.where(valid, jnp.maximum(best, -functools.reduce(jnp.maximum, dots)), best)
-    return best
+@_max_min_on_sphere.defjvp
+def _max_min_on_sphere_jvp(primals, tangents):
+    """``d (s c . rows[k])`` on the current piece: ``c`` the winning candidate's unit
+    direction (a function of its rows), ``s`` its sign, ``k`` its active row held fixed."""
+    (rows,), (d_rows,) = primals, tangents
+    best, which, sign = _max_min_scalar(rows, track=True)
+    a, b, c = jnp.asarray(_candidate_table(rows.shape[0]))[jnp.maximum(which, 0)]
+    pair, triple = (b == c) & (a != b), b != c
+
+    def value(rows):
+        x = _candidate(rows[a], rows[b], rows[c], pair, triple)
+        direction = sign * x / jnp.sqrt(jnp.maximum(jnp.dot(x, x), jnp.finfo(x.dtype).tiny))
+        dots = jnp.sum(rows * direction, axis=-1)
+        return dots[jax.lax.stop_gradient(jnp.argmin(dots))]
+
+    _, d_best = jax.jvp(value, (rows,), (d_rows,))
+    return best, jnp.where(which >= 0, d_best, 0.0)
 
 
 def force_closure(p: jax.Array, n_in: jax.Array, mu: jax.Array) -> tuple[jax.Array, jax.Array]:

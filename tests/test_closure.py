@@ -150,3 +150,25 @@ def test_degenerate_input_is_not_closure_and_finite():
 
     grads = jax.jit(jax.grad(total_margin, argnums=(0, 1, 2)))(p, n, mu)
     assert all(np.all(np.isfinite(g)) for g in grads)
+
+
+def test_margin_gradient_matches_central_differences():
+    """d margin / d(p, n, mu) along random directions on random force-closure grasps: reverse
+    mode (the winning candidate's custom JVP) against central differences, float64."""
+    rng = np.random.default_rng(7)
+    p, n = sample_grasps("cylinder", rng, 4000)
+    mu = random_mu(rng, 4000)
+    with jax.enable_x64(True):
+        fc, margin = map(np.asarray, jax.jit(jax.vmap(force_closure))(p, n, mu))
+        picked = np.where(fc & (margin > 0.02))[0][:8]
+        assert len(picked) == 8
+        margin_of = jax.jit(lambda p, n, mu: force_closure(p, n, mu)[1])
+        grad = jax.jit(jax.grad(margin_of, argnums=(0, 1, 2)))
+        h = 1e-6
+        for j in picked:
+            args = tuple(jnp.asarray(x[j], jnp.float64) for x in (p, n, mu))
+            d = tuple(jnp.asarray(rng.normal(size=np.shape(a))) for a in args)
+            fd = (margin_of(*(a + h * v for a, v in zip(args, d, strict=True)))
+                  - margin_of(*(a - h * v for a, v in zip(args, d, strict=True)))) / (2 * h)
+            along = sum(jnp.sum(g * v) for g, v in zip(grad(*args), d, strict=True))
+            np.testing.assert_allclose(along, fd, rtol=1e-5, atol=1e-7)
