@@ -217,8 +217,10 @@ def evaluate_contacts(
     targets = jnp.where(contacts.hit[:, None], targets, obj.pos)
     # Without q_init, q0 is the mid-range seed (or a kept role's posture in its place): the
     # restarts leave theirs out, so that no seed runs twice.
+    restarts = problem.ik_restarts + (q_init is None)
     solve = jax.vmap(lambda f, t, q0: ik.finger_ik(kin, f, t, q0, iterations=problem.ik_iterations,
-                                                   tol=problem.ik_tol, mid_seed=q_init is not None))
+                                                   restarts=restarts, tol=problem.ik_tol,
+                                                   mid_seed=q_init is not None))
     q0 = q_mid if q_init is None else q_init
     q0 = jnp.where(problem.kept[:, None], problem.q_rest[fingers], q0)
     sol = solve(fingers, targets, q0)

@@ -19,6 +19,7 @@ from jaxgrasp import chromosome as chrom
 from jaxgrasp.errors import ParameterError
 from jaxgrasp.forces import ForceConfig
 from jaxgrasp.geometry import euler_xyz_to_mat, quat_to_mat
+from jaxgrasp.ik import SEED_FRACTIONS
 
 #: Table I of the paper: (A1, A2, A3) for the grasping forces, manipulability and joint terms.
 WEIGHT_PRESETS = {
@@ -86,6 +87,12 @@ class GraspProblem:
       force_config: the contact-force solver's settings (`ForceConfig`: facets, cone kind and
         iterations static; the minimum normal force f_min traced).
       ik_iterations: static IK iteration count.
+      ik_restarts: static number of IK seeds from `ik.SEED_FRACTIONS` run beside the first
+        posture (mid-range, a kept role's posture or the tracking's warm start); 0 by default:
+        on the LMS and Allegro hands the restarts changed no verdict and no fitness on 24,576
+        GA rows each of the cylinder, box and sphere but 3 of the Allegro's 2,025 feasible
+        sphere rows (session 19), at 1.36x the evaluator's cost, and in tracking a restart
+        would make a holding finger jump to another posture.
       check_holds: static, whether `holds` are checked (the planner's regrasp batches).
     """
 
@@ -122,6 +129,7 @@ class GraspProblem:
     ik_tol: jnp.ndarray
     force_config: ForceConfig
     ik_iterations: int = _field(static=True)
+    ik_restarts: int = _field(static=True)
     check_holds: bool = _field(static=True)
 
     def replace(self, **changes) -> GraspProblem:
@@ -274,6 +282,7 @@ def make_problem(
     f_min: float = 0.0,
     force_config: ForceConfig | None = None,
     ik_iterations: int = 16,
+    ik_restarts: int = 0,
     bounds_samples: int = 4096,
     key: jax.Array | None = None,
     dtype=None,
@@ -296,6 +305,9 @@ def make_problem(
         raise ParameterError(f"min_closure_margin must be in [0, 1); got {min_closure_margin}")
     if not np.isfinite(ik_tol) or ik_tol <= 0:
         raise ParameterError(f"ik_tol must be > 0; got {ik_tol}")
+    if not 0 <= ik_restarts < len(SEED_FRACTIONS):
+        raise ParameterError(f"ik_restarts must be in [0, {len(SEED_FRACTIONS) - 1}]; "
+                             f"got {ik_restarts}")
     gene_lo, gene_hi = chrom.bounds(obj.shape, a)
 
     def as_array(x):
@@ -335,6 +347,7 @@ def make_problem(
         ik_tol=as_array(ik_tol),
         force_config=dataclasses.replace(force_config or ForceConfig(), f_min=as_array(f_min)),
         ik_iterations=int(ik_iterations),
+        ik_restarts=int(ik_restarts),
         check_holds=False,
     )
     problem = problem.replace(nominal_angles=as_array(nominal_angles(problem)))

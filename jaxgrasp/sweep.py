@@ -400,7 +400,8 @@ def _demo(config: dict) -> tuple[RunPoints, tuple[str, ...]]:
 
 _OBJECT_ARGS = ("kind", "radius", "height", "size", "wall", "bottom", "mass", "mu", "pos", "quat")
 _PROBLEM_ARGS = ("weights", "fingers", "gravity", "extra_wrench", "t_bounds", "alpha_range",
-                 "margin", "limit_margin", "ik_tol", "f_min", "ik_iterations", "bounds_samples")
+                 "margin", "limit_margin", "ik_tol", "f_min", "ik_iterations", "ik_restarts",
+                 "bounds_samples")
 _REPLICATE = "seed"  # a grid name that only tells replicates apart (keys come from point_id)
 
 

@@ -7,7 +7,9 @@ import pytest
 
 from jaxgrasp import chromosome as chrom
 from jaxgrasp import fitness, gaiting, synthesis
+from jaxgrasp.errors import ParameterError
 from jaxgrasp.fitness import REASON_BIT, evaluate
+from jaxgrasp.problem import make_problem
 
 
 @pytest.fixture(scope="module")
@@ -15,6 +17,14 @@ def population(cylinder_problem):
     p = cylinder_problem
     x = chrom.sample(jax.random.key(1), p.obj.shape, 512, p.gene_lo, p.gene_hi)
     return x, evaluate(p, x)
+
+
+@pytest.mark.parametrize("kwargs", [{"ik_restarts": 6}, {"ik_restarts": -1}, {"ik_tol": 0.0},
+                                    {"alpha_range": (0.5, 0.2)}, {"limit_margin": np.nan}])
+def test_bad_problem_parameters_raise_one_line_errors(lms, cylinder, kwargs):
+    with pytest.raises(ParameterError, match=next(iter(kwargs))) as info:
+        make_problem(lms, cylinder, t_bounds=((0, 0, 0), (1, 1, 1)), **kwargs)
+    assert "\n" not in str(info.value)
 
 
 def test_shapes_and_values(cylinder_problem, population):
