@@ -49,7 +49,7 @@ class IKResult(NamedTuple):
     residual: jax.Array
     """Distance from the fingertip centre to the target in m. Shape: ()."""
     success: jax.Array
-    """``residual < tol``. Shape: () bool."""
+    """``residual < tol``, as the winning seed computed it. Shape: () bool."""
 
 
 def _dot(a, b):
