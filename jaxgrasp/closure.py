@@ -144,7 +144,10 @@ def _candidate_table(n_rows: int) -> np.ndarray:
 
 def _candidate(ra, rb, rc, pair, triple):
     """The unnormalised candidate direction of rows ``ra, rb, rc``: ``ra`` (a row), ``ra + rb``
-    (``pair``, a bisector) or ``(ra − rb) × (ra − rc)`` (``triple``). Shapes: (3,) each."""
+    (``pair``, a bisector) or ``(ra − rb) × (ra − rc)`` (``triple``). Shapes: (3,) each.
+
+    `_max_min_scalar`'s formulas on arrays, the kind chosen by traced flags (the JVP's one
+    winning candidate); that loop keeps them in scalar form, each kind picked at trace time."""
     x = jnp.where(pair, ra + rb, ra)
     return jnp.where(triple, jnp.cross(ra - rb, ra - rc), x)
 
@@ -207,7 +210,7 @@ def _max_min_on_sphere_jvp(primals, tangents):
 
     def value(rows):
         x = _candidate(rows[a], rows[b], rows[c], pair, triple)
-        direction = sign * x / jnp.sqrt(jnp.maximum(jnp.dot(x, x), jnp.finfo(x.dtype).tiny))
+        direction = sign * x / jnp.sqrt(jnp.maximum(jnp.sum(x * x), jnp.finfo(x.dtype).tiny))
         dots = jnp.sum(rows * direction, axis=-1)
         return dots[jax.lax.stop_gradient(jnp.argmin(dots))]
 

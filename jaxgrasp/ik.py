@@ -173,6 +173,15 @@ def _with_implicit_derivative_jvp(primals, tangents):
     return q_star, _solution_derivative(kin, finger, q_star, lo, hi, q_mid) @ tangents[2]
 
 
+def _pick(best, values):
+    """``values[best]`` (leading axis) as a select chain, not a gather: elementwise under vmap,
+    and XLA 0.10's CPU emitter failed ("Failed to translate module to LLVM IR") on the gather
+    fused with the residual after it."""
+    return functools.reduce(
+        lambda acc, k: jnp.where(best == k, values[k], acc), range(1, values.shape[0]), values[0]
+    )
+
+
 @functools.partial(jax.jit, static_argnames=("iterations", "restarts", "mid_seed"))
 def finger_ik(
     kin: FingerChains,
@@ -245,21 +254,14 @@ def finger_ik(
     if q_init is not None:
         score = score.at[0].set(jnp.where(solved[0], -1.0, score[0]))
     best = jnp.argmin(score)
-    # A select chain, not qs[best]: elementwise under vmap, and XLA 0.10's CPU emitter failed
-    # ("Failed to translate module to LLVM IR") on the gather fused with the residual below.
-    q_star = functools.reduce(
-        lambda acc, k: jnp.where(best == k, qs[k], acc), range(1, qs.shape[0]), qs[0]
-    )
+    q_star = _pick(best, qs)
     q_star = jax.lax.stop_gradient(q_star)
     q = _with_implicit_derivative(kin, finger, target, q_star, lo, hi, q_mid)
     residual = safe_norm(finger_tip(kin, finger, q) - target)  # differentiable in target
     # Success is the winning seed's (the same value): `residual < tol` came out False for
     # residuals of 1e-8 in 137 of 10,000 rows of the evaluator in `lax.map` chunks, at LLVM -O2
     # only, on this CPU with jax 0.10.2 (a miscompile; benchmarks.evaluate's chunk check).
-    success = functools.reduce(
-        lambda acc, k: jnp.where(best == k, solved[k], acc), range(1, qs.shape[0]), solved[0]
-    )
-    return IKResult(q=q, residual=residual, success=success)
+    return IKResult(q=q, residual=residual, success=_pick(best, solved))
 
 
 def hand_ik(

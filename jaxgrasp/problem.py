@@ -89,10 +89,10 @@ class GraspProblem:
       ik_iterations: static IK iteration count.
       ik_restarts: static number of IK seeds from `ik.SEED_FRACTIONS` run beside the first
         posture (mid-range, a kept role's posture or the tracking's warm start); 0 by default:
-        on the LMS and Allegro hands the restarts changed no verdict and no fitness on 24,576
-        GA rows each of the cylinder, box and sphere but 3 of the Allegro's 2,025 feasible
-        sphere rows (session 19), at 1.36x the evaluator's cost, and in tracking a restart
-        would make a holding finger jump to another posture.
+        restarts almost never change a verdict or a fitness (3 of 2,025 feasible Allegro sphere
+        grasps, none on the LMS hand: `benchmarks/results/ik-restarts-session19-cpu.log`),
+        cost 1.36x the evaluator's time, and in tracking would make a holding finger jump to
+        another posture.
       check_holds: static, whether `holds` are checked (the planner's regrasp batches).
     """
 
