@@ -10,11 +10,21 @@ import os
 # them (benchmarks/README.md), so only the tests drop them.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 "
                       "--xla_cpu_use_fusion_emitters=false")
-# No persistent compilation cache in the tests (the CLI, run in-process, would turn one on in
-# ~/.cache for the rest of the worker): each run compiles what it tests, and a cache left by an
-# older checkout cannot hide a change. (Two wrong-program incidents once blamed on it came from
-# shape treedefs that compared equal, fixed in `shapes`; docs/status.md, session 10.)
+# One compilation cache per test run, in a fresh folder: the run's xdist workers, its notebook
+# kernel and its subprocesses (they inherit the controller's environment, which jax reads)
+# compile a program that another of them compiled only once (the suite's wall time 1,052 ->
+# 873 s, session 20). A cache that outlives the run would let an older checkout's programs
+# stand in for a change's, so the folder is new each run and removed at its end; the CLI's own
+# cache (~/.cache, turned on in-process by `jaxgrasp ...` calls) stays off.
 os.environ["JAXGRASP_CACHE"] = ""
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxgrasp-tests-xla-")
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], True)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
