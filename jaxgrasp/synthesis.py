@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrasp import chromosome as chrom
 from jaxgrasp import fitness, ga
@@ -131,8 +132,27 @@ def _run_many(problem, keys, config, batched_problem):
     return jax.vmap(_run, in_axes=(axes, 0, None))(problem, keys, config)
 
 
-#: Full evaluations of chromosomes (R, N, 7), row r by its own problem (batched (R, ...)).
-evaluate_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
+_evaluate_all_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
+#: Full evaluations of rows x (M, 7), row i by its own problem (batched (M, ...)).
+_evaluate_rows = jax.jit(jax.vmap(fitness.evaluate_one))
+
+
+def evaluate_runs(problem, runs: jnp.ndarray) -> fitness.Evaluation:
+    """Full evaluations of chromosomes `runs` (R, N, 7), run r by its own problem (batched
+    (R, ...)). Shape: (R, N, ...).
+
+    Up to `fitness.CHUNK` rows in all run as CHUNK rows, each with its run's problem (padded
+    with copies of the last row), so every small batch (a plan's regrasp runs, those of
+    several plans, a few runs' populations) shares one compiled program; a larger batch is
+    one call compiled for its shape.
+    """
+    n_runs, n = runs.shape[:2]
+    if n_runs * n > fitness.CHUNK:
+        return _evaluate_all_runs(problem, runs)
+    rows = np.minimum(np.arange(fitness.CHUNK), n_runs * n - 1)  # on the host: no compiles
+    ev = _evaluate_rows(jax.tree.map(lambda a: np.asarray(a)[rows // n], problem),
+                        np.asarray(runs).reshape(-1, runs.shape[-1])[rows])
+    return jax.tree.map(lambda x: x[: n_runs * n].reshape((n_runs, n) + x.shape[1:]), ev)
 
 
 def synthesize_many(
