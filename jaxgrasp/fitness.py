@@ -327,8 +327,13 @@ def decode(problem, chromosome: jnp.ndarray) -> chrom.Contacts:
                           contacts.hit | kept)
 
 
+@jax.jit
 def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
-    """Decode one chromosome (Shape (7,)) and evaluate it with the problem's fingers."""
+    """Decode one chromosome (Shape (7,)) and evaluate it with the problem's fingers.
+
+    Jitted so that its trace is made once per problem structure and reused by every program
+    that vmaps it (the GA's fitness, the verification, `evaluate_batch`); XLA inlines it.
+    """
     finite = jnp.all(jnp.isfinite(chromosome))
     safe = jnp.where(finite, chromosome, 0.5 * (problem.gene_lo + problem.gene_hi))
     in_bounds = jnp.all((safe >= problem.gene_lo) & (safe <= problem.gene_hi))
