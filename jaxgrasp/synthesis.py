@@ -144,7 +144,8 @@ def evaluate_runs(problem, runs: jnp.ndarray) -> fitness.Evaluation:
     Up to `fitness.CHUNK` rows in all run as CHUNK rows, each with its run's problem (padded
     with copies of the last row), so every small batch (a plan's regrasp runs, those of
     several plans, a few runs' populations) shares one compiled program; a larger batch is
-    one call compiled for its shape.
+    one call compiled for its shape. A host function (the small path indexes on the host), as
+    `fitness.evaluate` is.
     """
     n_runs, n = runs.shape[:2]
     if n_runs * n > fitness.CHUNK:
