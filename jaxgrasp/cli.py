@@ -8,6 +8,7 @@ file is either complete or absent, and the command says what it saved.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 
@@ -33,6 +34,8 @@ def _floats(n: int | None = None):
             ) from None
         if n is not None and len(values) != n:
             raise argparse.ArgumentTypeError(f"expected {n} numbers, got {len(values)}: {text!r}")
+        if not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
         return values
 
     return parse

@@ -12,9 +12,6 @@ import numpy as np
 
 from jaxgrasp.errors import ParameterError
 
-#: `--edge-margin`'s default on a box or a mesh (m).
-EDGE_MARGIN = 0.001
-
 _saved: list[str] = []
 
 
@@ -57,18 +54,15 @@ def build_object(args, hand):
         pos = np.asarray(hand.grasp_centre)
     kind = args.object
     mesh = Path(kind).suffix.lower() in {".stl", ".obj", ".ply", ".off", ".glb"}
-    # A contact at a box's or a mesh's edge has no well-defined normal (it slips off).
-    margin = args.edge_margin if args.edge_margin is not None else (
-        EDGE_MARGIN if mesh or kind == "box" else 0.0)
-    # The paper's cylinder is grasped on its side: its end caps are forbidden (Figs. 8-11).
-    forbidden = (objects.caps(),) if kind == "cylinder" else None
-    kwargs = dict(mass=args.mass, mu=args.mu, pos=pos, quat=quat, forbidden=forbidden)
+    if mesh and (args.radius, args.height, args.size) != (None, None, None):
+        raise ParameterError(f"--radius, --height and --size do not apply to a mesh ({kind})")
+    kwargs = dict(mass=args.mass, mu=args.mu, pos=pos, quat=quat)
     if mesh:
         obj = objects.load_mesh_object(kind, **kwargs)
     else:
         obj = objects.make_object(kind, radius=args.radius, height=args.height, size=args.size,
                                   **kwargs)
-    return objects.add_regions(obj, objects.edges(margin)) if margin > 0 else obj
+    return objects.with_default_regions(obj, mesh=mesh, edge_margin=args.edge_margin)
 
 
 def build_problem(args, hand, obj, **kw):
@@ -128,7 +122,9 @@ def _ga_config(args):
     changes = {}
     if getattr(args, "pop", None) is not None:
         pop = args.pop
-        changes.update(pop_size=pop, n_parents=max(1, pop // 2), n_elite=max(1, pop // 4))
+        if pop < 2:
+            raise ParameterError(f"--pop must be >= 2, got {pop}")
+        changes.update(pop_size=pop, n_parents=max(2, pop // 2), n_elite=max(1, pop // 4))
     if getattr(args, "generations", None) is not None:
         changes["max_generations"] = args.generations
     return config.replace(**changes) if changes else config
@@ -139,10 +135,12 @@ def synth(args) -> int:
 
     from jaxgrasp import records, synthesis
 
+    if args.out and Path(args.out).is_dir():
+        raise ParameterError(f"--out {args.out} is a folder; give the record's file name")
+    config = _ga_config(args)
     h = load_hand_arg(args)
     obj = build_object(args, h)
     problem = build_problem(args, h, obj)
-    config = _ga_config(args)
     key = jax.random.key(args.seed)
     state = synthesis.init_state(problem, key, config)
     chunk = 25
@@ -185,10 +183,12 @@ def plan(args) -> int:
 
     from jaxgrasp import gaiting
 
-    config = planner_config(args)  # checked before the hand and problem are built
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():  # checked before the hand and problem are built
+        raise ParameterError(f"--out {out} exists and is not a folder")
+    config = planner_config(args)
     h = load_hand_arg(args)
     obj = build_object(args, h)
-    problem = build_problem(args, h, obj)
     if args.task == "rotate":
         step = np.radians(args.step if args.step is not None else 2.0)
         point = np.asarray(args.point if args.point is not None else obj.pos, float)
@@ -196,10 +196,10 @@ def plan(args) -> int:
     else:
         step = args.step if args.step is not None else 1e-3
         task = gaiting.translation_task(args.direction, args.distance, step)
+    problem = build_problem(args, h, obj)
     logging.basicConfig(format="plan %(message)s", stream=sys.stderr)
     logging.getLogger(gaiting.__name__).setLevel(logging.INFO)
     result = gaiting.plan(h, problem, task, jax.random.key(args.seed), config)
-    out = Path(args.out)
     result.save(out / "plan.json")
     note_saved(out / "plan.json")
     if not args.no_figures:

@@ -166,6 +166,27 @@ def forbidden_regions(*regions: Region, dtype=None) -> Forbidden:
                      tuple(r.kind for r in regions))
 
 
+#: The edge margin (m) that `with_default_regions` forbids on a box or a mesh.
+EDGE_MARGIN = 0.001
+
+
+def with_default_regions(obj: GraspObject, *, mesh: bool = False,
+                         edge_margin: float | None = None) -> GraspObject:
+    """`obj` with the regions the `jaxgrasp` commands and sweeps forbid by default: a
+    cylinder's end caps (the paper's grasps are lateral, Figs. 8-11) and the sharp edges within
+    `edge_margin` (m; default `EDGE_MARGIN` on a box or a mesh (`mesh`), none elsewhere): a
+    contact at an edge has no well-defined normal and slips off it."""
+    if edge_margin is not None and not edge_margin >= 0:
+        raise ParameterError(f"edge_margin must be >= 0 (m), got {edge_margin}")
+    kind = obj.shape.kind
+    regions = [caps()] if kind == "cylinder" else []
+    margin = edge_margin if edge_margin is not None else (
+        EDGE_MARGIN if mesh or kind == "box" else 0.0)
+    if margin > 0:
+        regions.append(edges(margin))
+    return add_regions(obj, *regions) if regions else obj
+
+
 def add_regions(obj: GraspObject, *regions: Region) -> GraspObject:
     """`obj` with `regions` forbidden too (after its own)."""
     extra = forbidden_regions(*regions, dtype=obj.forbidden.params.dtype)

@@ -60,11 +60,15 @@ def _float(x: float):
     return x if np.isfinite(x) else None
 
 
-def _new_file_mode() -> int:
-    """The mode `open` gives a new file: 0o666 less the process's umask."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+def _file_mode(path: Path) -> int:
+    """The mode a plain `open` leaves `path` with: its own if it exists, else 0o666 less the
+    process's umask."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], mode: str = "w") -> Path:
@@ -77,7 +81,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], mode: str
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        os.fchmod(fd, _new_file_mode())  # mkstemp's 0o600 would hide results from other users
+        os.fchmod(fd, _file_mode(path))  # mkstemp's 0o600 would hide results from others
         with os.fdopen(fd, mode) as f:
             write(f)
             f.flush()

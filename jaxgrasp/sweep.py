@@ -402,6 +402,8 @@ _OBJECT_ARGS = ("kind", "radius", "height", "size", "wall", "bottom", "mass", "m
 _PROBLEM_ARGS = ("weights", "fingers", "gravity", "extra_wrench", "t_bounds", "alpha_range",
                  "margin", "limit_margin", "ik_tol", "f_min", "ik_iterations", "ik_restarts",
                  "bounds_samples")
+#: `make_problem` arguments that fix a problem's static structure: one batch per value.
+_STATIC_PROBLEM_ARGS = ("fingers", "ik_iterations", "ik_restarts")
 _REPLICATE = "seed"  # a grid name that only tells replicates apart (keys come from point_id)
 
 
@@ -430,11 +432,13 @@ def _synth_points(problems, keys: jax.Array, config) -> dict:
 def _synth(config: dict) -> tuple[RunPoints, tuple[str, ...]]:
     """GA syntheses of the grasp of one object, a point per run.
 
-    Config: ``"hand"`` (default ``"lms"``), ``"object"`` (``make_object`` arguments, default
-    the paper's cylinder at the hand's grasp centre), ``"problem"`` (``make_problem``
-    arguments), ``"ga"`` (``GAConfig`` fields). A grid name overrides the one of these it
-    names (``mu``, ``radius``, ``weights``, ``pop_size``, ``p_mutation``, ...); ``seed`` only
-    numbers replicates. ``GAConfig`` fields and non-numeric names are static: one compiled
+    Config: ``"hand"`` (default ``"lms"``), ``"object"`` (``make_object`` arguments and
+    ``edge_margin``, default the paper's cylinder at the hand's grasp centre; the regions
+    forbidden as by ``jaxgrasp synth``: `objects.with_default_regions`), ``"problem"``
+    (``make_problem`` arguments), ``"ga"`` (``GAConfig`` fields); other keys are refused. A
+    grid name overrides the one of these it names (``mu``, ``radius``, ``weights``,
+    ``pop_size``, ``p_mutation``, ...); ``seed`` only numbers replicates. ``GAConfig``
+    fields, ``kind``, `_STATIC_PROBLEM_ARGS` and non-numeric names are static: one compiled
     batch per combination of their values. Each point builds its problem on the host (its
     normalisation bounds are estimated from its own key unless ``problem.t_bounds`` is set)
     and the chunk's problems are stacked into one batched synthesis (``synthesize_many``,
@@ -452,22 +456,31 @@ def _synth(config: dict) -> tuple[RunPoints, tuple[str, ...]]:
     unknown = sorted(set(names) - known)
     if unknown:
         raise ParameterError(f"synth sweep: unknown grid names {unknown}; known: {sorted(known)}")
-    for section in ("object", "problem", "ga"):
+    sections = {"object": (*_OBJECT_ARGS, "edge_margin"), "problem": _PROBLEM_ARGS,
+                "ga": ga_fields}
+    for section, allowed in sections.items():
         if not isinstance(config.get(section, {}), dict):
             raise ParameterError(f"synth sweep: '{section}' must be a JSON object")
+        extra = sorted(set(config.get(section, {})) - set(allowed))
+        if extra:
+            raise ParameterError(f"synth sweep: unknown '{section}' keys {extra}; known: "
+                                 f"{sorted(allowed)}")
     base_ga = GAConfig(**config.get("ga", {}))
     hand = load_hand(config.get("hand", "lms"))
     points = grid_points(grid)
     numeric = lambda name: all(
         np.asarray(p[name]).dtype.kind in "biuf" for p in points if p[name] is not None)
-    static = tuple(n for n in names if n in ga_fields or n in ("kind", "fingers") or not numeric(n))
+    static = tuple(n for n in names if n in ga_fields or n == "kind"
+                   or n in _STATIC_PROBLEM_ARGS or not numeric(n))
 
     def point_problem(point: dict, key: jax.Array):
-        obj_args = {"pos": np.asarray(hand.grasp_centre)} | config.get("object", {})
-        obj_args |= {k: v for k, v in point.items() if k in _OBJECT_ARGS}
-        obj = objects.make_object(**obj_args)
-        prob_args = config.get("problem", {})
-        prob_args |= {k: v for k, v in point.items() if k in _PROBLEM_ARGS}
+        obj_args = ({"pos": np.asarray(hand.grasp_centre)} | config.get("object", {})
+                    | {k: v for k, v in point.items() if k in _OBJECT_ARGS})
+        edge_margin = obj_args.pop("edge_margin", None)
+        obj = objects.with_default_regions(objects.make_object(**obj_args),
+                                           edge_margin=edge_margin)
+        prob_args = config.get("problem", {}) | {
+            k: v for k, v in point.items() if k in _PROBLEM_ARGS}
         return problem_module.make_problem(hand, obj, key=key, **prob_args)
 
     def run_points(params, keys):

@@ -14,6 +14,7 @@ Regenerate the documentation figure with::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -439,22 +440,35 @@ def animate_plan(plan: Plan, hand, obj_template, path: str | os.PathLike, *, fps
     ax = fig.add_subplot(projection="3d")
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92)
     writer = PillowWriter(fps=fps)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with writer.saving(fig, str(path), dpi):
+    with _replacing(path) as tmp:
+        writer.setup(fig, str(tmp), dpi)
         for n, i in enumerate(indices):
             ax.cla()
             scene.draw(ax, i, elev=elev, azim=azim, resolution=12)
             ax.set_title(f"{n + 1}/{len(indices)}  {scene.title(i)}", fontsize=7, pad=0)
             writer.grab_frame()
+        writer.finish()  # only once every frame is drawn: an interrupted GIF is not written
     return len(indices)
 
 
-def _save(fig: Figure, path: str | os.PathLike) -> Path:
+@contextlib.contextmanager
+def _replacing(path: str | os.PathLike):
+    """A temporary path beside `path`, with its suffix (the format), that replaces `path` when
+    the block ends normally and is removed otherwise: a figure is complete or absent."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _save(fig: Figure, path: str | os.PathLike) -> Path:
+    with _replacing(path) as tmp:
+        fig.savefig(tmp)
+    return Path(path)
 
 
 # --------------------------------------------------------------------------------------------

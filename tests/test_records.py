@@ -20,6 +20,9 @@ def test_atomic_write_gives_the_mode_of_a_plain_open(tmp_path):
             os.umask(old)
         assert oct(path.stat().st_mode & 0o777) == oct(plain.stat().st_mode & 0o777)
         assert path.read_text().strip().startswith("{")
+    path.chmod(0o640)  # a file rewritten keeps its mode, as with a plain open
+    records.write_json(path, {"a": 2})
+    assert oct(path.stat().st_mode & 0o777) == oct(0o640)
 
 
 def test_interrupted_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):

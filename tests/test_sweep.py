@@ -264,6 +264,9 @@ def test_killed_and_interrupted_cli_sweep_resumes_to_the_same_table(reference, t
         ({"grid": {"mu": [0.3], "colour": [1]}}, "unknown grid names"),
         ({"ga": [1, 2]}, "'ga' must be a JSON object"),
         ({"ga": {"pop_size": 1}}, "pop_size"),
+        ({"ga": {"popsize": 10}}, "unknown 'ga' keys ['popsize']"),
+        ({"object": {"forbidden": [["caps", [0.7, 0, 0, 0]]]}}, "unknown 'object' keys"),
+        ({"problem": {"iterations": 3}}, "unknown 'problem' keys"),
     ],
 )
 def test_synth_config_errors_are_one_line(tmp_path, capsys, change, message):
@@ -272,3 +275,11 @@ def test_synth_config_errors_are_one_line(tmp_path, capsys, change, message):
     assert _cli(["sweep", str(config), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err
+
+
+def test_synth_sweep_treats_structural_problem_arguments_as_static():
+    """Points of one chunk are stacked into one batched problem: a grid over a static field
+    of the problem (its IK iterations, say) must group chunks by value, not stack them."""
+    grid = {"ik_iterations": [8, 16], "ik_restarts": [0, 1], "mu": [0.3, 0.5]}
+    _, static = sweep._synth({"kind": "synth", "grid": grid})
+    assert {"ik_iterations", "ik_restarts"} <= set(static) and "mu" not in static

@@ -199,3 +199,23 @@ def test_chromosome_geometry_figure(tmp_path):
     assert _ink(tmp_path / "geometry.png") > MIN_INK
     texts = {t.get_text().strip() for t in fig.axes[0].texts}
     assert {"$P_1$", "$P_2$", "$P_3$", "$I_{AL}$", r"$\alpha$"} <= texts
+
+
+def test_an_interrupted_gif_leaves_the_old_file_and_no_temporary(tmp_path, plan, hand, held,
+                                                                monkeypatch):
+    path = tmp_path / "plan.gif"
+    path.write_bytes(b"old")
+    grab = viz.PillowWriter.grab_frame
+    calls = []
+
+    def interrupted(self, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        grab(self, **kw)
+
+    monkeypatch.setattr(viz.PillowWriter, "grab_frame", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        viz.animate_plan(plan, hand, held, path, max_frames=4, size=1, dpi=30)
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["plan.gif"]
