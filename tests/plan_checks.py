@@ -14,6 +14,11 @@ from reference_grasp import exact_closure_margins, ferrari_canny_l1
 from jaxgrasp.geometry import quat_to_mat
 
 CONTACT_TOL = 5e-4  # m, the issue's 0.5 mm
+#: Friction taken away in the closure check: the planner's closure margin (0.01) keeps a grasp
+#: in closure at several per cent less μ; a grasp at the edge of closure loses it at 1 %.
+MU_SLACK = 0.01
+FORCE_TOL = 1e-3  # of the weight (N; torques: of the weight times 1 cm)
+EXACT_TOL = 1e-7  # the SOCP margin that counts as positive (clarabel's tolerance: 1e-8)
 EDGE_ANGLE = 0.1  # rad: a surface normal this far from the fingertip centre's marks an edge
 
 
@@ -47,6 +52,32 @@ def check_contacts(hand, plan):
             assert abs(gap) <= CONTACT_TOL, (step.kind, finger, gap)
 
 
+def check_forces(hand, plan, shape, mu):
+    """Every step's forces hold the object: they balance its weight (force and torque about
+    its centre of mass, hand frame) and each lies in its exact friction cone about the
+    contact's inward normal (`_contact_normals`), pushing; fingers off the object exert none."""
+    weight = plan.object["mass"] * np.asarray(plan.gravity)
+    com = np.asarray(shape.com())
+    for step in plan.steps:
+        touching = [f for f, p in step.contacts.items() if p is not None]
+        assert {f for f, v in step.forces_hand.items() if v is not None} <= set(touching)
+        rot = np.asarray(quat_to_mat(step.object_quat))
+        points = np.stack([step.contacts[f] for f in touching])
+        forces = np.stack([np.zeros(3) if step.forces_hand.get(f) is None
+                           else np.asarray(step.forces_hand[f]) for f in touching])
+        arms = (points - com) @ rot.T
+        force, torque = forces.sum(axis=0) + weight, np.cross(arms, forces).sum(axis=0)
+        assert np.linalg.norm(force) <= FORCE_TOL * np.linalg.norm(weight), (step.kind, force)
+        assert np.linalg.norm(torque) <= FORCE_TOL * np.linalg.norm(weight) * 0.01, step.kind
+        n_in = _contact_normals(hand, shape, step, touching, points)
+        n_in = n_in / np.linalg.norm(n_in, axis=1, keepdims=True)
+        local = forces @ rot  # object frame
+        normal = np.sum(local * n_in, axis=1)
+        tangent = np.linalg.norm(local - normal[:, None] * n_in, axis=1)
+        assert np.all(normal >= -FORCE_TOL), (step.kind, normal)
+        assert np.all(tangent <= mu * normal + FORCE_TOL * np.linalg.norm(weight)), step.kind
+
+
 def check_joint_limits(hand, plan):
     """Every step's joints lie in the MJCF ranges."""
     lo, hi = hand.mj_model.jnt_range[:, 0], hand.mj_model.jnt_range[:, 1]
@@ -72,17 +103,17 @@ def _contact_normals(hand, shape, step, touching, points):
 
 
 def check_closure(hand, plan, shape, mu, min_margin) -> set:
-    """Every step with three or more contacts holds: the Ferrari–Canny ε (qhull) of all its
-    contacts is positive, or 0 (the origin on the pyramids' hull) with the exact cones' margin
-    of one of its three-contact grasps positive. A place step has four contacts. Force closure
-    is invariant under a rigid motion of the grasp (the pyramids' ε up to their facets'
-    orientation about each normal; the exact cones' margin exactly), so each set of contacts
-    is checked once, in the object frame, however many steps hold the object with it (the
-    normals of `_contact_normals`). Returns the contact counts checked."""
+    """Every step is flagged in force closure and holds with its margin: the Ferrari–Canny ε
+    (qhull) of all its contacts is not negative, and one of its three-contact grasps is in
+    force closure with exact cones at `MU_SLACK` less friction (clarabel SOCP margin
+    positive), so a grasp at the very edge of closure fails. A place step has four
+    contacts. Force closure is invariant under a rigid motion of the grasp (the pyramids' ε
+    up to their facets' orientation about each normal; the exact cones' margin exactly), so
+    each set of contacts is checked once, in the object frame, however many steps hold the
+    object with it (the normals of `_contact_normals`). Returns the contact counts checked."""
     checked, done = set(), set()
     for step in plan.steps:
-        if not step.force_closure:
-            continue
+        assert step.force_closure, (step.kind, step.amplitude)
         assert step.margin >= min_margin - 1e-6, step.kind
         touching = [f for f, p in step.contacts.items() if p is not None]
         assert len(touching) >= 3
@@ -95,12 +126,12 @@ def check_closure(hand, plan, shape, mu, min_margin) -> set:
         # The pyramids are inscribed in the cones: qhull must never find the origin outside
         # their hull. With lateral contacts (horizontal normals through the axis) it lies
         # exactly on the hull's boundary (ε = ±1e-17, also at 64 facets), which proves
-        # nothing either way, so the exact cones (clarabel SOCP) must then hold it strictly.
+        # nothing either way: the exact cones decide.
         eps = ferrari_canny_l1(points, normals, mu, points.mean(axis=0), facets=32,
                                torque_scale=0.015)
         triples = np.array(list(itertools.combinations(range(len(touching)), 3)))
         exact = exact_closure_margins(points[triples], normals[triples],
-                                      np.full(len(triples), mu), 0.015).max()
-        assert eps > -1e-9 and (eps > 1e-9 or exact > 0), (step.kind, touching, eps, exact)
+                                      np.full(len(triples), mu * (1 - MU_SLACK)), 0.015).max()
+        assert eps > -1e-9 and exact > EXACT_TOL, (step.kind, touching, eps, exact)
         checked.add(len(touching))
     return checked

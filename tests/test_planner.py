@@ -13,7 +13,7 @@ from functools import partial
 import jax
 import numpy as np
 import pytest
-from plan_checks import check_closure, check_contacts, check_joint_limits
+from plan_checks import check_closure, check_contacts, check_forces, check_joint_limits
 
 from jaxgrasp import gaiting
 from jaxgrasp.plan import Plan
@@ -81,6 +81,10 @@ def test_every_contact_matches_mujoco_kinematics(lms, rotation_plan):
 
 def test_joint_limits(lms, rotation_plan):
     check_joint_limits(lms, rotation_plan)
+
+
+def test_forces_balance_the_weight_inside_the_cones(lms, cylinder_problem, rotation_plan):
+    check_forces(lms, rotation_plan, cylinder_problem.obj.shape, float(cylinder_problem.obj.mu))
 
 
 def test_holding_grasps_are_force_closure_by_qhull(lms, cylinder_problem, rotation_plan,
