@@ -200,9 +200,21 @@ def _table(points, chunks: list[dict]) -> dict[str, np.ndarray]:
     order = np.argsort(merged["point_id"], kind="stable")
     table = {"point_id": merged.pop("point_id")[order]}
     for name in points[0]:
-        table[name] = np.asarray([p[name] for p in points])
+        table[name] = _parameter_column([p[name] for p in points])
     table.update({name: value[order] for name, value in merged.items()})
     return table
+
+
+def _parameter_column(values: list) -> np.ndarray:
+    """A parameter's values as one column; values of different shapes or kinds (a preset name
+    beside a weight vector, None beside numbers) as their JSON texts."""
+    try:
+        column = np.asarray(values)
+    except ValueError:  # ragged
+        column = None
+    if column is None or column.dtype == object:
+        return np.asarray([json.dumps(np.asarray(v, dtype=object).tolist()) for v in values])
+    return column
 
 
 def _csv_columns(table: dict[str, np.ndarray]):

@@ -283,3 +283,15 @@ def test_synth_sweep_treats_structural_problem_arguments_as_static():
     grid = {"ik_iterations": [8, 16], "ik_restarts": [0, 1], "mu": [0.3, 0.5]}
     _, static = sweep._synth({"kind": "synth", "grid": grid})
     assert {"ik_iterations", "ik_restarts"} <= set(static) and "mu" not in static
+
+
+def test_parameters_of_mixed_shapes_make_a_json_text_column(tmp_path):
+    """A static name whose values differ in shape (a preset name beside a weight vector)."""
+    grid = {"weights": ["cylinder", [1.0, 0.0, 0.0]], "mu": [0.3, 0.5]}
+    run_points = lambda params, keys: {"value": np.zeros(len(keys))}
+    table = sweep.sweep(grid, run_points, tmp_path, chunk_size=2, static=("weights",),
+                        progress=False)
+    assert table["weights"].tolist() == ['"cylinder"', '"cylinder"', "[1.0, 0.0, 0.0]",
+                                         "[1.0, 0.0, 0.0]"]
+    header = (tmp_path / sweep.RESULTS_FILE).read_text().splitlines()[0]
+    assert "weights" in header.split(",")
