@@ -293,12 +293,14 @@ LIFT_FRACTION = 0.3
 def _path_clear(problem, q_full, finger, waypoints, touching, n):
     """Whether `finger` moving through `waypoints` (W, J) stays clear, other fingers fixed.
 
-    At `n` points per segment: the object and the other fingers are never touched (a moving
+    At the waypoints between the first and the last (those two touch the object) and at `n`
+    points inside each segment: the object and the other fingers are never touched (a moving
     finger may pass within the collision margin of another), the palm is cleared by the margin.
     """
     s = jnp.linspace(0, 1, n + 2)[1:-1]
     a, b = waypoints[:-1], waypoints[1:]
-    path = (a[:, None] + s[None, :, None] * (b - a)[:, None]).reshape(-1, a.shape[-1])
+    inside = (a[:, None] + s[None, :, None] * (b - a)[:, None]).reshape(-1, a.shape[-1])
+    path = jnp.concatenate([waypoints[1:-1], inside])
 
     def clear(q):
         obj_gap, finger_gap, palm_gap = fitness.clearances(

@@ -232,3 +232,20 @@ def test_gait_moves_expand_to_lift_vias_and_place():
                      ("lift", 2, 5.0), ("move", 2, 6.0)]
     np.testing.assert_array_equal(q_end[1], q(4))
     np.testing.assert_array_equal(q_end[2], q(6))
+
+
+def test_a_finger_path_is_checked_at_its_waypoints(cylinder_problem):
+    """A via posture inside the object fails the path check even with no samples between
+    the waypoints (the via postures are plan steps of their own)."""
+    from jaxgrasp import ik
+
+    problem, finger = cylinder_problem, int(cylinder_problem.fingers[1])
+    kin, q_full = problem.kin, problem.q_rest
+    inside = ik.finger_ik(kin, finger, problem.obj.pos, iterations=problem.ik_iterations,
+                          restarts=1).q  # the fingertip reaches into the cylinder's axis
+    rest = q_full[finger]
+    touching = np.zeros(q_full.shape[0], bool)
+    path_clear = jax.jit(partial(gaiting._path_clear, n=0))
+    assert bool(path_clear(problem, q_full, finger, np.stack([rest, rest, rest]), touching))
+    assert not bool(path_clear(problem, q_full, finger, np.stack([rest, inside, rest]),
+                               touching))
