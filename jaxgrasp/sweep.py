@@ -480,8 +480,8 @@ def _synth(config: dict) -> tuple[RunPoints, tuple[str, ...]]:
     base_ga = GAConfig(**config.get("ga", {}))
     hand = load_hand(config.get("hand", "lms"))
     points = grid_points(grid)
-    numeric = lambda name: all(
-        np.asarray(p[name]).dtype.kind in "biuf" for p in points if p[name] is not None)
+    numeric = lambda name: all(  # a None (the default) stacks with no number: static
+        p[name] is not None and np.asarray(p[name]).dtype.kind in "biuf" for p in points)
     static = tuple(n for n in names if n in ga_fields or n == "kind"
                    or n in _STATIC_PROBLEM_ARGS or not numeric(n))
 

@@ -144,11 +144,12 @@ def evaluate_runs(problem, runs: jnp.ndarray) -> fitness.Evaluation:
     Up to `fitness.CHUNK` rows in all run as CHUNK rows, each with its run's problem (padded
     with copies of the last row), so every small batch (a plan's regrasp runs, those of
     several plans, a few runs' populations) shares one compiled program; a larger batch is
-    one call compiled for its shape. A host function (the small path indexes on the host), as
-    `fitness.evaluate` is.
+    one call compiled for its shape, as is every batch under a trace (inside `jit` or
+    `shard_map`: a sweep's `synthesize_many`), where the small path cannot index on the host.
     """
     n_runs, n = runs.shape[:2]
-    if n_runs * n > fitness.CHUNK:
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((problem, runs)))
+    if traced or n_runs * n > fitness.CHUNK:
         return _evaluate_all_runs(problem, runs)
     rows = np.minimum(np.arange(fitness.CHUNK), n_runs * n - 1)  # on the host: no compiles
     ev = _evaluate_rows(jax.tree.map(lambda a: np.asarray(a)[rows // n], problem),

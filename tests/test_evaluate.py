@@ -114,6 +114,12 @@ def test_the_reported_best_is_the_first_grasp_verified_feasible(cylinder_problem
     best, best_ev = synthesis.verified_best(problems, jnp.asarray(runs), batched_problem=True)
     np.testing.assert_array_equal(np.asarray(best), np.asarray(x[wanted]))
     np.testing.assert_array_equal(np.asarray(best_ev.feasible), [True, True, False])
+    # under a trace (a sweep's jitted `synthesize_many`) the small batch cannot be indexed on
+    # the host: the same verdicts from the traced path
+    traced = jax.jit(lambda pr, r: synthesis.verified_best(pr, r, batched_problem=True))
+    best_t, best_ev_t = traced(problems, jnp.asarray(runs))
+    np.testing.assert_array_equal(np.asarray(best_t), np.asarray(best))
+    np.testing.assert_array_equal(np.asarray(best_ev_t.feasible), [True, True, False])
 
 
 def test_why_infeasible_gives_the_shares_of_fresh_draws(cylinder_problem):

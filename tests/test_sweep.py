@@ -280,9 +280,11 @@ def test_synth_config_errors_are_one_line(tmp_path, capsys, change, message):
 def test_synth_sweep_treats_structural_problem_arguments_as_static():
     """Points of one chunk are stacked into one batched problem: a grid over a static field
     of the problem (its IK iterations, say) must group chunks by value, not stack them."""
-    grid = {"ik_iterations": [8, 16], "ik_restarts": [0, 1], "mu": [0.3, 0.5]}
+    grid = {"ik_iterations": [8, 16], "ik_restarts": [0, 1], "mu": [0.3, 0.5],
+            "mass": [None, 0.05]}
     _, static = sweep._synth({"kind": "synth", "grid": grid})
     assert {"ik_iterations", "ik_restarts"} <= set(static) and "mu" not in static
+    assert "mass" in static  # None (the default) beside a number: one batch per value
 
 
 def test_parameters_of_mixed_shapes_make_a_json_text_column(tmp_path):
