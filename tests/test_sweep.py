@@ -297,3 +297,19 @@ def test_parameters_of_mixed_shapes_make_a_json_text_column(tmp_path):
                                          "[1.0, 0.0, 0.0]"]
     header = (tmp_path / sweep.RESULTS_FILE).read_text().splitlines()[0]
     assert "weights" in header.split(",")
+
+
+@pytest.mark.slow
+def test_a_small_synth_sweep_runs_end_to_end(tmp_path, capsys):
+    """`jaxgrasp sweep` of GA syntheses in chunks of a few rows (its verification then runs
+    under the sweep's trace) with a default (None) beside a number: every point synthesised."""
+    config = tmp_path / "synth.json"
+    config.write_text(json.dumps({
+        "kind": "synth", "grid": {"mass": [None, 0.05], "seed": [0, 1]}, "chunk_size": 2,
+        "ga": {"pop_size": 4, "n_parents": 2, "n_elite": 1, "max_generations": 2},
+        "problem": {"t_bounds": [[0, 0, 0], [1, 0.1, 10]]}}))
+    assert _cli(["sweep", str(config), "--out", str(tmp_path / "out")]) == 0
+    with open(tmp_path / "out" / sweep.RESULTS_FILE) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["mass"] for r in rows] == ["null", "null", "0.05", "0.05"]
+    assert all(r["feasible_found"] == "True" and int(r["generations"]) == 2 for r in rows)
