@@ -414,8 +414,6 @@ _OBJECT_ARGS = ("kind", "radius", "height", "size", "wall", "bottom", "mass", "m
 _PROBLEM_ARGS = ("weights", "fingers", "gravity", "extra_wrench", "t_bounds", "alpha_range",
                  "margin", "limit_margin", "ik_tol", "f_min", "ik_iterations", "ik_restarts",
                  "bounds_samples")
-#: `make_problem` arguments that fix a problem's static structure: one batch per value.
-_STATIC_PROBLEM_ARGS = ("fingers", "ik_iterations", "ik_restarts")
 _REPLICATE = "seed"  # a grid name that only tells replicates apart (keys come from point_id)
 
 
@@ -450,11 +448,11 @@ def _synth(config: dict) -> tuple[RunPoints, tuple[str, ...]]:
     (``make_problem`` arguments), ``"ga"`` (``GAConfig`` fields); other keys are refused. A
     grid name overrides the one of these it names (``mu``, ``radius``, ``weights``,
     ``pop_size``, ``p_mutation``, ...); ``seed`` only numbers replicates. ``GAConfig``
-    fields, ``kind``, `_STATIC_PROBLEM_ARGS` and non-numeric names are static: one compiled
-    batch per combination of their values. Each point builds its problem on the host (its
-    normalisation bounds are estimated from its own key unless ``problem.t_bounds`` is set)
-    and the chunk's problems are stacked into one batched synthesis (``synthesize_many``,
-    sharded over the local devices).
+    fields, ``kind``, ``fingers``, the problem's static fields and non-numeric names are
+    static: one compiled batch per combination of their values. Each point builds its problem
+    on the host (its normalisation bounds are estimated from its own key unless
+    ``problem.t_bounds`` is set) and the chunk's problems are stacked into one batched
+    synthesis (``synthesize_many``, sharded over the local devices).
     """
     from jaxgrasp import objects, synthesis
     from jaxgrasp import problem as problem_module
@@ -482,8 +480,10 @@ def _synth(config: dict) -> tuple[RunPoints, tuple[str, ...]]:
     points = grid_points(grid)
     numeric = lambda name: all(  # a None (the default) stacks with no number: static
         p[name] is not None and np.asarray(p[name]).dtype.kind in "biuf" for p in points)
-    static = tuple(n for n in names if n in ga_fields or n == "kind"
-                   or n in _STATIC_PROBLEM_ARGS or not numeric(n))
+    structural = {f.name for f in dataclasses.fields(problem_module.GraspProblem)
+                  if f.metadata.get("static")}  # e.g. the IK's iterations: one batch per value
+    static = tuple(n for n in names if n in ga_fields or n in ("kind", "fingers")
+                   or n in structural or not numeric(n))
 
     def point_problem(point: dict, key: jax.Array):
         obj_args = ({"pos": np.asarray(hand.grasp_centre)} | config.get("object", {})

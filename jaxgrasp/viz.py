@@ -14,7 +14,6 @@ Regenerate the documentation figure with::
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import os
@@ -23,12 +22,12 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from matplotlib.animation import PillowWriter
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d import proj3d
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+from PIL import Image
 
 from jaxgrasp import chromosome as chrom
 from jaxgrasp import hand as hand_lib
@@ -36,6 +35,7 @@ from jaxgrasp import shapes
 from jaxgrasp.errors import ParameterError
 from jaxgrasp.geometry import euler_xyz_to_mat, quat_to_mat
 from jaxgrasp.plan import Limit, Plan, Step, format_amplitude
+from jaxgrasp.records import atomic_write
 
 PALM_COLOR = "0.55"
 OBJECT_COLOR = "tab:blue"
@@ -439,36 +439,29 @@ def animate_plan(plan: Plan, hand, obj_template, path: str | os.PathLike, *, fps
     fig = _new_figure(size, size, dpi)
     ax = fig.add_subplot(projection="3d")
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92)
-    writer = PillowWriter(fps=fps)
-    with _replacing(path) as tmp:
-        writer.setup(fig, str(tmp), dpi)
-        for n, i in enumerate(indices):
-            ax.cla()
-            scene.draw(ax, i, elev=elev, azim=azim, resolution=12)
-            ax.set_title(f"{n + 1}/{len(indices)}  {scene.title(i)}", fontsize=7, pad=0)
-            writer.grab_frame()
-        writer.finish()  # only once every frame is drawn: an interrupted GIF is not written
+    frames = []
+    for n, i in enumerate(indices):
+        ax.cla()
+        scene.draw(ax, i, elev=elev, azim=azim, resolution=12)
+        ax.set_title(f"{n + 1}/{len(indices)}  {scene.title(i)}", fontsize=7, pad=0)
+        frames.append(_frame(fig))
+    # written only once every frame is drawn: an interrupted GIF leaves the old file
+    atomic_write(path, lambda f: frames[0].save(f, format="GIF", save_all=True,
+                                                append_images=frames[1:],
+                                                duration=int(1000 / fps), loop=0), mode="wb")
     return len(indices)
 
 
-@contextlib.contextmanager
-def _replacing(path: str | os.PathLike):
-    """A temporary path beside `path`, with its suffix (the format), that replaces `path` when
-    the block ends normally and is removed otherwise: a figure is complete or absent."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+def _frame(fig: Figure) -> Image.Image:
+    """The figure drawn, as an RGBA image."""
+    fig.canvas.draw()
+    return Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).copy()
 
 
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
-    with _replacing(path) as tmp:
-        fig.savefig(tmp)
-    return Path(path)
+    """`fig` saved atomically (`records.atomic_write`) in the format of `path`'s suffix."""
+    path = Path(path)
+    return atomic_write(path, lambda f: fig.savefig(f, format=path.suffix[1:]), mode="wb")
 
 
 # --------------------------------------------------------------------------------------------

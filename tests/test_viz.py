@@ -205,16 +205,16 @@ def test_an_interrupted_gif_leaves_the_old_file_and_no_temporary(tmp_path, plan,
                                                                 monkeypatch):
     path = tmp_path / "plan.gif"
     path.write_bytes(b"old")
-    grab = viz.PillowWriter.grab_frame
+    frame = viz._frame
     calls = []
 
-    def interrupted(self, **kw):
+    def interrupted(fig):
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        grab(self, **kw)
+        return frame(fig)
 
-    monkeypatch.setattr(viz.PillowWriter, "grab_frame", interrupted)
+    monkeypatch.setattr(viz, "_frame", interrupted)
     with pytest.raises(KeyboardInterrupt):
         viz.animate_plan(plan, hand, held, path, max_frames=4, size=1, dpi=30)
     assert path.read_bytes() == b"old"
