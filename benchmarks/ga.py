@@ -6,7 +6,10 @@ normalisation bounds estimated as `make_problem` does):
 1. ``synthesize`` with ``GAConfig.paper()`` run to convergence (the stability test), compile
    apart, the median over ``--seeds`` keys of the run time (target: 50 ms on the 2-core CPU);
 2. ``synthesize_many`` of R runs of exactly 100 generations (stability test off), R = 10,000
-   (``--quick``: 16): compile, run time, runs/s and evaluations/s;
+   (``--quick``: 16): compile, run time, runs/s and evaluations/s, rounds per run; its
+   evaluation split into ``--chunks`` groups of runs (default ``ga.default_chunks``), and
+   again into ``--baseline-chunks`` (default 1: every run evaluated at every round) in the
+   same process, for ``speedup_vs_baseline_chunks``;
 3. pygad (the ``bench`` extra; skipped when not installed) with the paper's sizes (24
    individuals, 12 parents, 6 elites, mutation probability 0.25) driving the NumPy reference
    evaluator (`benchmarks/reference.py`): the wall time to reach the median fitness of (1),
@@ -80,22 +83,28 @@ def converged_synthesis(problem, seeds: int) -> dict:
             "loadavg": os.getloadavg()[0]}
 
 
-def batched_runs(problem, runs: int) -> dict:
-    """`runs` syntheses of exactly GENERATIONS generations in one compiled call."""
+def batched_runs(problem, runs: int, chunks: int | None) -> dict:
+    """`runs` syntheses of exactly GENERATIONS generations in one compiled call, a round's
+    evaluation split into `chunks` groups of runs (`ga.evolve_many`; None: its default)."""
     config = ga.GAConfig.paper().replace(max_generations=GENERATIONS, stable_generations=0)
+    chunks = ga.default_chunks(runs * config.n_children) if chunks is None else chunks
     keys = ga.run_keys(jax.random.key(2), runs)
     start = time.perf_counter()
-    block(synthesize_many(problem, keys, config))
+    block(synthesize_many(problem, keys, config, chunks=chunks))
     compile_s = time.perf_counter() - start  # includes the first run
     start = time.perf_counter()
-    out = block(synthesize_many(problem, keys, config))
+    out = block(synthesize_many(problem, keys, config, chunks=chunks))
     run_s = time.perf_counter() - start
     evaluations = int(np.sum(np.asarray(out.evaluations)))
+    rounds = np.asarray(out.evaluations) // config.n_children
     fitness = np.asarray(out.evaluation.fitness)
-    return {"runs": runs, "generations": GENERATIONS, "compile_and_first_run_s": compile_s,
+    return {"runs": runs, "generations": GENERATIONS, "chunks": chunks,
+            "compile_and_first_run_s": compile_s,
             "run_s": run_s, "runs_per_s": runs / run_s, "evaluations": evaluations,
             "crossover_rounds": config.crossover_rounds,
             "evals_per_s": evaluations / run_s,
+            "rounds_per_run": {"mean": float(rounds.mean()), "min": int(rounds.min()),
+                               "max": int(rounds.max())},
             "feasible_runs": int(np.sum(np.isfinite(fitness))),
             "median_fitness": float(np.median(fitness)), "loadavg": os.getloadavg()[0]}
 
@@ -170,6 +179,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, default=5, help="converged syntheses timed")
     parser.add_argument("--runs", type=int, help="batched runs (default 16 quick, 10,000 full)")
     parser.add_argument("--cap", type=float, help="pygad time cap in s (60 quick, 600 full)")
+    parser.add_argument("--chunks", type=int,
+                        help="groups of runs a round's evaluation is split into (default: "
+                             "ga.default_chunks)")
+    parser.add_argument("--baseline-chunks", type=int, default=1,
+                        help="the batched runs again with this many groups, in the same process, "
+                             "for the ratio (default 1: every run evaluated every round; 0: skip)")
     args = parser.parse_args(argv)
     runs = args.runs or (16 if args.quick else 10_000)
     cap = args.cap or (60.0 if args.quick else 600.0)
@@ -178,15 +193,23 @@ def main(argv=None) -> dict:
     single = converged_synthesis(problem, args.seeds)
     print(f"synthesize: compile {single['compile_s']:.1f} s, run {single['run_s'] * 1e3:.0f} ms "
           f"(median of {args.seeds}), fitness {single['median_fitness']:.4g}", flush=True)
-    many = batched_runs(problem, runs)
+    many = batched_runs(problem, runs, args.chunks)
     print(f"synthesize_many: {runs} runs in {many['run_s']:.2f} s", flush=True)
     payload = {"quick": args.quick, "versions": versions(), "problem": "cylinder, LMS, float32",
                "converged_synthesis": single, "batched": many}
+    batched = [many]
+    if args.baseline_chunks and args.baseline_chunks != many["chunks"]:
+        base = batched_runs(problem, runs, args.baseline_chunks)
+        many["speedup_vs_baseline_chunks"] = base["run_s"] / many["run_s"]
+        payload["batched_baseline"] = base
+        batched.append(base)
+        print(f"synthesize_many, chunks={base['chunks']}: {runs} runs in {base['run_s']:.2f} s",
+              flush=True)
     rows = [{"what": "synthesize (converged)", "compile_s": single["compile_s"],
-             "run_s": single["run_s"], "fitness": single["median_fitness"]},
-            {"what": f"synthesize_many R={runs} x {GENERATIONS} gen",
-             "compile_s": many["compile_and_first_run_s"], "run_s": many["run_s"],
-             "fitness": many["median_fitness"]}]
+             "run_s": single["run_s"], "fitness": single["median_fitness"]}] + [
+            {"what": f"synthesize_many R={runs} x {GENERATIONS} gen, chunks={b['chunks']}",
+             "compile_s": b["compile_and_first_run_s"], "run_s": b["run_s"],
+             "fitness": b["median_fitness"]} for b in batched]
     if pygad is not None:
         cpu = pygad_time_to_target(hand, problem, single["median_fitness"], cap)
         cpu["ratio"] = cpu["time_s"] / single["run_s"]

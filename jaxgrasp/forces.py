@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import backend
 from jaxgrasp.closure import (
     HIGHEST,
     contact_plane,
@@ -74,15 +75,20 @@ class ForceConfig:
     """Settings of `contact_forces`.
 
     Static (changing one recompiles): ``facets`` (pyramid sides, >= 3), ``cone``
-    ("pyramid" | "exact"), ``iterations`` (cap on the active-set steps), ``newton_steps``
-    (KKT Newton steps of the exact cone). Traced: ``f_min`` (minimum normal
-    force, N) and ``tol`` (relative constraint tolerance for ``SOLVED``; None: ``sqrt(eps) / 10``
-    of the dtype, 3e-5 in float32, 1.5e-9 in float64).
+    ("pyramid" | "exact"), ``iterations`` (cap on the active-set steps), ``untested_steps``
+    (steps taken before the first convergence test, a loop of known trip count in which
+    converged grasps stay put: on a GPU each tested step costs a device-to-host copy of the
+    test, about a third of a step's time in the evaluator; None: ``3 * iterations // 4`` on
+    a GPU, 0 elsewhere, where a loop stops as soon as every grasp of the batch has
+    converged), ``newton_steps`` (KKT Newton steps of the exact cone). Traced: ``f_min``
+    (minimum normal force, N) and ``tol`` (relative constraint tolerance for ``SOLVED``; None:
+    ``sqrt(eps) / 10`` of the dtype, 3e-5 in float32, 1.5e-9 in float64).
     """
 
     facets: int = dataclasses.field(default=8, metadata=dict(static=True))
     cone: str = dataclasses.field(default="pyramid", metadata=dict(static=True))
     iterations: int = dataclasses.field(default=32, metadata=dict(static=True))
+    untested_steps: int | None = dataclasses.field(default=None, metadata=dict(static=True))
     newton_steps: int = dataclasses.field(default=6, metadata=dict(static=True))
     f_min: float | jax.Array = 0.0
     tol: float | jax.Array | None = None
@@ -96,6 +102,16 @@ class ForceConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ParameterError(f"ForceConfig.{name} must be an int >= 1, got {value!r}")
+        steps = self.untested_steps
+        if steps is not None and not (isinstance(steps, int) and 0 <= steps <= self.iterations):
+            raise ParameterError(f"ForceConfig.untested_steps must be None or an int in "
+                                 f"[0, iterations={self.iterations}], got {steps!r}")
+
+    def first_test(self) -> int:
+        """`untested_steps`, its default resolved for the default backend (at trace time)."""
+        if self.untested_steps is not None:
+            return self.untested_steps
+        return 3 * self.iterations // 4 if backend.on_gpu() else 0
 
 
 @jax.tree_util.register_dataclass
@@ -212,7 +228,7 @@ class _DualState(NamedTuple):
     count: jax.Array  # () int
 
 
-def _dual_active_set(table, tol, iterations, dtype):
+def _dual_active_set(table, tol, iterations, untested, dtype):
     """Goldfarb-Idnani dual active-set method for ``min 1/2 |s|^2`` s.t. ``a_k . s >= b_k``.
 
     Starts at ``s = 0`` and adds the most violated constraint, dropping active ones whose
@@ -224,6 +240,8 @@ def _dual_active_set(table, tol, iterations, dtype):
       table: ``s -> (a (K, 3), b (K,))``, the constraints (cutting planes may depend on s).
       tol: violation accepted at the optimum (absolute, scalar).
       iterations: cap on the steps (static).
+      untested: steps taken before the first convergence test (static, <= iterations); a
+        converged state is left as it is.
 
     Returns:
       The final `_DualState`; ``done & ~infeasible`` is optimal.
@@ -294,7 +312,12 @@ def _dual_active_set(table, tol, iterations, dtype):
         adding=jnp.zeros((), bool), done=jnp.zeros((), bool), infeasible=jnp.zeros((), bool),
         count=jnp.zeros((), jnp.int32),
     )
-    return jax.lax.while_loop(lambda st: ~st.done & (st.count < iterations), step, init)
+    def step_unless_done(_, st: _DualState) -> _DualState:
+        return jax.tree.map(partial(jnp.where, st.done), st, step(st))
+
+    untested_state = jax.lax.fori_loop(0, untested, step_unless_done, init)
+    return jax.lax.while_loop(lambda st: ~st.done & (st.count < iterations), step,
+                              untested_state)
 
 
 def _newton_kkt(values, s, lam, keys, active):
@@ -386,7 +409,8 @@ def contact_forces(
     else:  # cutting planes only need to find the active set; Newton converges on it
         table = partial(_linearise, partial(values, fixed))
         newton_steps, identify_tol = config.newton_steps, jnp.maximum(tol, _IDENTIFY_TOL)
-    st = _dual_active_set(table, identify_tol * scale, config.iterations, dtype)
+    st = _dual_active_set(table, identify_tol * scale, config.iterations, config.first_test(),
+                          dtype)
     s, lam, active = st.s, st.lam, st.active
     for _ in range(newton_steps - 1):
         s, lam = _newton_kkt(partial(values, fixed), s, lam, st.keys, active)

@@ -52,12 +52,13 @@ Cost and counting: a whole run is one ``while_loop`` of rounds, each a single fi
 of ``n_children`` (``N`` rounded up to pairs) rows, whatever the run is doing: an initial
 round, a crossover round (usually one or two per generation; more only when feasible children
 are rare) or the generation's mutation round (padded with copies of the population). The
-compiled program thus holds ``fitness_fn`` once, which bounds its compile time; and under
-``jax.vmap`` (``evolve_many``) every run goes on at its own pace (a run drawing its initial
-population or a third crossover round does not hold the others at a generation's end): the
-loop runs until the slowest run stops, finished runs frozen (their state no longer changes),
-so a batched run follows the same trajectory as the run alone (its floats may differ by
-rounding where vmap changes how XLA computes ``fitness_fn``). ``evaluations`` counts every row
+compiled program thus holds ``fitness_fn`` once, which bounds its compile time; and in
+``evolve_many`` every run goes on at its own pace (a run drawing its initial population or a
+third crossover round does not hold the others at a generation's end): the loop runs until
+the slowest run stops, finished runs frozen (their state no longer changes, and their rows
+are not evaluated where a whole group of runs is finished), so a batched run follows the
+same trajectory as the run alone (its floats may differ by rounding where batching changes
+how XLA computes ``fitness_fn``). ``evaluations`` counts every row
 passed to ``fitness_fn``, ``retries`` every round drawn beyond the first (initial population
 and each generation's crossover).
 
@@ -79,6 +80,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import backend
 from jaxgrasp.errors import ParameterError
 
 FitnessFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
@@ -469,22 +471,15 @@ def _stable(history, generation, initial_best, config: GAConfig) -> jax.Array:
     return (generation >= window) & (past - best <= config.stable_rtol * jnp.abs(past))
 
 
-def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _Space,
-           config: GAConfig) -> GAState:
-    """One round: a single fitness call of ``n_children`` rows, whichever the run's phase.
-
-    An initial round (lines 001–004) draws candidates and keeps the feasible ones; a
-    crossover round (lines 011–015) keeps the pairs whose children are both feasible; the
-    mutation round (lines 016–020) ends the generation (or the crossover's last round does,
-    when nothing is mutated), then the stop test runs. No check of ``state.done``.
-    """
-    n, n_elite, n_parents, rows = (config.pop_size, config.n_elite, config.n_parents,
-                                   config.n_children)
-    n_pairs, mutating = rows // 2, n_elite < n
+def _propose(state: GAState, sample_fn: SampleFn, space: _Space,
+             config: GAConfig) -> tuple[jax.Array, dict]:
+    """A round's candidates (``n_children``, D), whichever the run's phase, and what
+    `_accept` needs of the round (the phase, the merged population, the mutants)."""
+    n_elite, n_parents, rows = config.n_elite, config.n_parents, config.n_children
+    n_pairs = rows // 2
     initialising = state.initialising(config)
     crossing = ~initialising & (state.filled < n_pairs) & (
         state.crossover_rounds < config.crossover_rounds)
-    mutation_round = ~initialising & ~crossing
 
     # the candidates of each phase (cheap next to the fitness call)
     drawn = _into_box(jnp.asarray(
@@ -499,21 +494,38 @@ def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _S
     child_fitness = jnp.where(starting, state.fitness[:n_parents][fallback], state.child_fitness)
     pairs = _pairs(jax.random.fold_in(crossover_key, state.crossover_rounds), parents, space,
                    config)
-
-    def merged(children, child_fitness):  # line 016: elites and children, the N best
-        return _sorted(
-            jnp.concatenate([state.population[:n_elite], children.reshape(rows, -1)]),
-            jnp.concatenate([state.fitness[:n_elite], child_fitness.reshape(rows)]),
-            n,
-        )
-
-    population, fitness = merged(children, child_fitness)
+    population, fitness = _merged(state, children, child_fitness, config)
     mutants, picked = _mutants(mutation_keys, population[n_elite:], space, config,
                                state.p_mutation)
     padded = jnp.concatenate([mutants, population[: rows - mutants.shape[0]]])
     candidates = jnp.where(initialising, drawn,
                            jnp.where(crossing, pairs.reshape(rows, -1), padded))
-    candidate_fitness, feasible = _evaluate(fitness_fn, candidates)
+    return candidates, dict(initialising=initialising, crossing=crossing, drawn=drawn,
+                            pairs=pairs, children=children, child_fitness=child_fitness,
+                            population=population, fitness=fitness, mutants=mutants,
+                            picked=picked)
+
+
+def _merged(state: GAState, children, child_fitness, config: GAConfig):
+    """Line 016: the ``n_elite`` best of the population and the children, the N best."""
+    n_elite, rows = config.n_elite, config.n_children
+    return _sorted(
+        jnp.concatenate([state.population[:n_elite], children.reshape(rows, -1)]),
+        jnp.concatenate([state.fitness[:n_elite], child_fitness.reshape(rows)]),
+        config.pop_size,
+    )
+
+
+def _accept(state: GAState, proposal: dict, candidate_fitness: jax.Array,
+            feasible: jax.Array, config: GAConfig) -> GAState:
+    """The state after a round whose candidates `_propose` made and the fitness call scored
+    (``candidate_fitness``, ``feasible``: (n_children,)). No check of ``state.done``."""
+    n, n_elite, rows = config.pop_size, config.n_elite, config.n_children
+    n_pairs, mutating = rows // 2, n_elite < n
+    initialising, crossing = proposal["initialising"], proposal["crossing"]
+    mutation_round = ~initialising & ~crossing
+    drawn, pairs, mutants = proposal["drawn"], proposal["pairs"], proposal["mutants"]
+    population, fitness = proposal["population"], proposal["fitness"]
 
     # initial rounds: the first feasible draws fill the population
     init_population, init_fitness, found = _fill(state.population, state.fitness, state.found,
@@ -526,12 +538,13 @@ def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _S
 
     # crossover (line 013): a pair is accepted when both children are feasible
     accepted = crossing & feasible.reshape(n_pairs, 2).all(axis=1)
-    children, child_fitness, filled = _fill(children, child_fitness, state.filled, pairs,
+    children, child_fitness, filled = _fill(proposal["children"], proposal["child_fitness"],
+                                            state.filled, pairs,
                                             candidate_fitness.reshape(n_pairs, 2), accepted)
     crossover_rounds = state.crossover_rounds + crossing
     if mutating:
         # mutation (lines 019–020): a mutant is kept only if feasible
-        kept = picked & feasible[: mutants.shape[0]]
+        kept = proposal["picked"] & feasible[: mutants.shape[0]]
         others = jnp.where(kept[:, None], mutants, population[n_elite:])
         other_fitness = jnp.where(kept, candidate_fitness[: mutants.shape[0]], fitness[n_elite:])
         next_population, next_fitness = _sorted(
@@ -539,7 +552,7 @@ def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _S
             jnp.concatenate([fitness[:n_elite], other_fitness]), n)
         ends = mutation_round
     else:
-        next_population, next_fitness = merged(children, child_fitness)
+        next_population, next_fitness = _merged(state, children, child_fitness, config)
         ends = crossing & ~((filled < n_pairs) & (crossover_rounds < config.crossover_rounds))
 
     generation = state.generation + ends
@@ -572,6 +585,19 @@ def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _S
         children=children,
         child_fitness=child_fitness,
     )
+
+
+def _round(state: GAState, fitness_fn: FitnessFn, sample_fn: SampleFn, space: _Space,
+           config: GAConfig) -> GAState:
+    """One round: a single fitness call of ``n_children`` rows, whichever the run's phase.
+
+    An initial round (lines 001–004) draws candidates and keeps the feasible ones; a
+    crossover round (lines 011–015) keeps the pairs whose children are both feasible; the
+    mutation round (lines 016–020) ends the generation (or the crossover's last round does,
+    when nothing is mutated), then the stop test runs. No check of ``state.done``.
+    """
+    candidates, proposal = _propose(state, sample_fn, space, config)
+    return _accept(state, proposal, *_evaluate(fitness_fn, candidates), config)
 
 
 def run(
@@ -662,40 +688,106 @@ def evolve_many(
     hi: jax.Array,
     periodic: jax.Array,
     config: GAConfig = GAConfig(),
+    *,
+    params_axis: int | None = 0,
+    chunks: int | None = None,
 ) -> GAResult:
-    """``R`` independent runs in one vmapped computation.
+    """``R`` independent runs in one computation: run ``r`` follows
+    ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone.
 
-    The while_loop of rounds runs until the slowest run stops; finished runs are frozen, so
-    run ``r`` follows ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone. Each run
-    is in its own phase (initial draws, crossover, mutation) at each round, so the device's
-    work is (rounds of the slowest run) x R x ``n_children`` rows, while ``evaluations``
-    counts a run's own rows only.
+    Each run is in its own phase (initial draws, crossover, mutation) at each round; the loop
+    of rounds goes on until the slowest run stops, finished runs frozen. The fitness calls of
+    a round are made only for the runs still going (`_evaluate_going`): the runs are split
+    into ``chunks`` groups of ``ceil(R / chunks)``, the going ones first, and only the groups
+    holding a going run are evaluated, so the slow runs' last rounds cost a fraction of a
+    round of all runs (rounds per run vary: 214 to 387 for 100 generations of the paper's GA
+    on the cylinder, 10,000 runs). ``chunks = 1`` evaluates every run at every round (one
+    call of R x ``n_children`` rows). ``evaluations`` counts a run's own rows. A run's floats
+    may differ by rounding from the run alone and with ``chunks`` (XLA compiles the fitness
+    call of another batch shape in another loop), and where that flips a verdict at a
+    constraint boundary the run's trajectory differs from there on; a given call is
+    deterministic.
 
     Args:
       keys: one key per run (see ``run_keys``). Shape: (R,) typed keys or (R, 2) raw keys.
       fitness_fn: ``(params_r, x (M, D)) -> (fitness (M,), feasible (M,))``.
-      params: a pytree whose leaves have a leading (R,) axis (weights, mu, poses, sizes, ...).
+      params: a pytree whose leaves have a leading (R,) axis (weights, mu, poses, sizes, ...),
+        or one shared by every run with ``params_axis=None``.
       sample_fn: ``(params_r, key, M) -> (M, D)``.
       lo, hi: box bounds, shared (D,) or per run (R, D).
       periodic: Shape: (D,) bool.
       config: the GA's parameters.
+      params_axis: 0 (per-run params) or None (shared).
+      chunks: groups of runs the fitness calls are split into (>= 1); None: `default_chunks`.
 
     Returns a ``GAResult`` whose fields have a leading (R,) axis.
     """
-
-    def one(key, run_params, run_lo, run_hi):
-        return evolve(
-            key,
-            partial(fitness_fn, run_params),
-            partial(sample_fn, run_params),
-            run_lo,
-            run_hi,
-            periodic,
-            config,
-        )
-
+    chunks = default_chunks(keys.shape[0] * config.n_children) if chunks is None else chunks
+    if chunks < 1:
+        raise ParameterError(f"chunks must be >= 1, got {chunks}")
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
-    return jax.vmap(one, in_axes=(0, 0, bound_axis(lo), bound_axis(hi)))(keys, params, lo, hi)
+    lo_axis, hi_axis = bound_axis(lo), bound_axis(hi)
+    states = jax.vmap(init, in_axes=(0, lo_axis, hi_axis, None, None))(
+        keys, lo, hi, periodic, config)
+
+    def propose(state, run_params, run_lo, run_hi):
+        return _propose(state, partial(sample_fn, run_params), _space(run_lo, run_hi, periodic),
+                        config)
+
+    def one_round(states):
+        candidates, proposals = jax.vmap(propose, in_axes=(0, params_axis, lo_axis, hi_axis))(
+            states, params, lo, hi)
+        going = ~states.done
+        scores = _evaluate_going(fitness_fn, params, params_axis, candidates, going, chunks)
+        after = jax.vmap(partial(_accept, config=config))(states, proposals, *scores)
+        freeze = lambda old, new: jnp.where(
+            going.reshape(going.shape + (1,) * (new.ndim - 1)), new, old)
+        return jax.tree.map(freeze, states, after)
+
+    states = jax.lax.while_loop(lambda s: ~jnp.all(s.done), one_round, states)
+    return jax.vmap(result)(states)
+
+
+#: Fewest rows per group of `default_chunks`, by backend: a smaller group's fitness call costs
+#: more in fixed overhead than the finished runs it leaves out save. Measured, paper GA on the
+#: cylinder, 100 generations: H100, 10,000 runs (240,000 rows a round): 2 groups 9.62 s, 4
+#: 9.91 s, 8 11.11 s, 1 11.29 s; this 2-core CPU: 8 runs (192 rows) 1.28 s in 4 groups
+#: against 1.12 s in one, 64 runs 4.62 s in 2 groups against 6.15 s in one.
+GROUP_ROWS = {"cpu": 512, "gpu": 100_000}
+MAX_GROUPS = 4
+
+
+def default_chunks(rows: int) -> int:
+    """Groups for a round of ``rows`` rows (all runs): as many as keep `GROUP_ROWS` rows each,
+    1 to `MAX_GROUPS`, for the default backend."""
+    least = GROUP_ROWS["gpu" if backend.on_gpu() else "cpu"]
+    return max(1, min(MAX_GROUPS, rows // least))
+
+
+def _evaluate_going(fitness_fn, params, params_axis, candidates, going, chunks):
+    """`_evaluate` of each run's candidates (R, M, D) by its own ``params``, for the groups of
+    ``ceil(R / chunks)`` runs that hold a going run (the going runs first); the others get
+    fitness ``inf``, infeasible. Returns (fitness (R, M), feasible (R, M))."""
+    n_runs, rows = candidates.shape[:2]
+    evaluate = jax.vmap(lambda p, x: _evaluate(partial(fitness_fn, p), x),
+                        in_axes=(params_axis, 0))
+    if chunks == 1:
+        return evaluate(params, candidates)
+    size = -(-n_runs // chunks)
+    order = jnp.argsort(~going, stable=True)  # the going runs first
+    order = jnp.concatenate([order, jnp.full(size * chunks - n_runs, n_runs, order.dtype)])
+    n_groups = (jnp.sum(going, dtype=jnp.int32) + size - 1) // size
+
+    def group(i, scores):
+        runs = jax.lax.dynamic_slice_in_dim(order, i * size, size)  # n_runs: padding
+        valid = jnp.minimum(runs, n_runs - 1)
+        run_params = params if params_axis is None else jax.tree.map(lambda a: a[valid], params)
+        fitness, feasible = evaluate(run_params, candidates[valid])
+        return (scores[0].at[runs].set(fitness, mode="drop"),
+                scores[1].at[runs].set(feasible, mode="drop"))
+
+    empty = (jnp.full((n_runs, rows), jnp.inf, candidates.dtype), jnp.zeros((n_runs, rows), bool))
+    return jax.lax.fori_loop(0, n_groups, group, empty)
 
 
 def run_keys(key: jax.Array, n_runs: int) -> jax.Array:

@@ -30,6 +30,7 @@ import numpy as np
 from scipy.optimize import nnls
 from scipy.spatial import ConvexHull, QhullError
 
+from jaxgrasp import backend
 from jaxgrasp.errors import ShapeError
 from jaxgrasp.geometry import axis_max, matmul, safe_norm
 
@@ -317,7 +318,8 @@ class Shape:
 
 
 def _golden_minimise(f, samples: int, iterations: int, dtype) -> jax.Array:
-    """Argmin over [0, 1] of `f`: best of `samples` grid points, then golden section around it."""
+    """Argmin over [0, 1] of `f`: best of `samples` grid points, then golden section around it
+    (unrolled on a GPU, `backend`)."""
     grid = jnp.linspace(0.0, 1.0, samples, dtype=dtype)
     values = jax.vmap(f)(grid)
     best = jnp.argmin(values)
@@ -337,7 +339,8 @@ def _golden_minimise(f, samples: int, iterations: int, dtype) -> jax.Array:
 
     c = hi - _INV_PHI * (hi - lo)
     d = lo + _INV_PHI * (hi - lo)
-    lo, hi, c, d, fc, fd = jax.lax.fori_loop(0, iterations, body, (lo, hi, c, d, f(c), f(d)))
+    lo, hi, c, d, fc, fd = jax.lax.fori_loop(0, iterations, body, (lo, hi, c, d, f(c), f(d)),
+                                             unroll=backend.on_gpu())
     mid = 0.5 * (lo + hi)
     candidates = jnp.stack([mid, grid[best]])
     return candidates[jnp.argmin(jnp.stack([f(mid), values[best]]))]

@@ -126,10 +126,11 @@ def synthesize(problem, key: jax.Array, config: ga.GAConfig | None = None) -> Sy
     return _result(_run_jit(problem, key, config or ga.GAConfig.paper()), problem)
 
 
-@partial(jax.jit, static_argnames=("config", "batched_problem"))
-def _run_many(problem, keys, config, batched_problem):
-    axes = 0 if batched_problem else None
-    return jax.vmap(_run, in_axes=(axes, 0, None))(problem, keys, config)
+@partial(jax.jit, static_argnames=("config", "batched_problem", "chunks"))
+def _run_many(problem, keys, config, batched_problem, chunks):
+    return ga.evolve_many(keys, population_fitness, problem, _sample, problem.gene_lo,
+                          problem.gene_hi, _periodic(), config,
+                          params_axis=0 if batched_problem else None, chunks=chunks)
 
 
 _evaluate_all_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
@@ -158,15 +159,18 @@ def evaluate_runs(problem, runs: jnp.ndarray) -> fitness.Evaluation:
 
 
 def synthesize_many(
-    problem, keys: jax.Array, config: ga.GAConfig | None = None, *, batched_problem: bool = False
+    problem, keys: jax.Array, config: ga.GAConfig | None = None, *, batched_problem: bool = False,
+    chunks: int | None = None,
 ) -> Synthesis:
-    """`R` independent syntheses in one compiled call.
+    """`R` independent syntheses in one compiled call (`ga.evolve_many`).
 
     `keys`: Shape (R,) (e.g. `ga.run_keys(key, R)`). With `batched_problem`, every array leaf
     of `problem` has a leading (R,) axis (`stack_problems`): seeds, weights, μ, poses and sizes
-    of one shape kind then vary per run without recompiling.
+    of one shape kind then vary per run without recompiling. `chunks`: the groups of runs a
+    round's evaluation is split into, so that finished runs are not evaluated (1: every run
+    at every round, in one call; None: `ga.default_chunks`).
     """
-    res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem)
+    res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem, chunks)
     return _result(res, problem, batched_problem)
 
 

@@ -27,6 +27,7 @@ FEASIBILITY_ATOL = 1e-4  # N, independent check of forces we call SOLVED
 GRAD_RTOL = 1e-5  # directional derivatives against central differences (float64)
 COUNT = 1200
 WELL_POSED_T1 = 1e4  # N^2; the loads here are below 2 N
+UNTESTED_STATUS_AGREEMENT = 0.998  # of 1,200 grasps (1 of them differed, exact cone, -O0)
 PAD_ROWS = 200  # `solve` pads smaller batches: one compiled `batch_solver` per cone and dtype
 
 
@@ -164,6 +165,26 @@ def test_matches_clarabel(cone, dtype):
     assert set(np.unique(status)) <= {SOLVED, INFEASIBLE, NOT_CONVERGED}
 
 
+@pytest.mark.parametrize("cone", ["pyramid", "exact"])
+def test_untested_steps_change_no_solution(cone):
+    """Steps before the first convergence test (the GPU's default) leave converged grasps
+    as they are. The same solutions whether every step is tested or none is: bit for bit
+    at XLA's default optimisation here, to float32 rounding under the tests' -O0 (another
+    program), where an infeasible grasp's last iterate may differ."""
+    args = [np.asarray(a, np.float32) for a in random_instances()[:5]]
+    tested = batch_solver(cone)(*args)
+    status, t1 = np.asarray(tested.status), np.asarray(tested.t1)
+    for untested in (8, 32):
+        config = ForceConfig(cone=cone, untested_steps=untested)
+        other = jax.jit(jax.vmap(functools.partial(contact_forces, config=config)))(*args)
+        other_status, other_t1 = np.asarray(other.status), np.asarray(other.t1)
+        assert np.mean(status == other_status) >= UNTESTED_STATUS_AGREEMENT
+        solved = (status == SOLVED) & (other_status == SOLVED)
+        assert solved.sum() > 300
+        np.testing.assert_allclose(other_t1[solved], t1[solved], rtol=T1_RTOL[np.float32])
+    assert ForceConfig().first_test() == (24 if jax.default_backend() == "gpu" else 0)
+
+
 @pytest.mark.x64  # float32 input with x64 on
 @pytest.mark.parametrize("cone", ["pyramid", "exact"])
 def test_spherical_cap_under_gravity_is_infeasible(cone):
@@ -270,3 +291,5 @@ def test_bad_config_raises():
         ForceConfig(facets=2)
     with pytest.raises(ParameterError, match="iterations"):
         ForceConfig(iterations=0)
+    with pytest.raises(ParameterError, match="untested_steps"):
+        ForceConfig(iterations=8, untested_steps=9)

@@ -215,6 +215,45 @@ def test_thousand_runs_in_one_call_equal_runs_alone(thousand_runs):
                 np.testing.assert_array_equal(batched, single)
 
 
+def test_runs_in_one_call_by_groups_equal_one_group_of_all_runs(paper_runs):
+    """``chunks`` only changes which finished runs are evaluated, not what a run does."""
+    params, grouped = paper_runs
+    keys = ga.run_keys(jax.random.key(3), 16)
+    whole = jax.jit(lambda keys, params: ga.evolve_many(
+        keys, sphere_fitness, params, box_sampler, LO, HI, PERIODIC, PAPER, chunks=1))(
+        keys, params)
+    assert len(set(np.asarray(grouped.generations).tolist())) > 1  # runs stop at other rounds
+    for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(whole), strict=True):
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=BATCH_RTOL)
+        else:
+            np.testing.assert_array_equal(a, b)
+
+
+def test_only_groups_holding_a_going_run_are_evaluated():
+    """8 runs in 4 groups of 2: run 5 alone goes on, so its group (run 5 and the first
+    finished run in the order, run 0) is evaluated; the other runs get inf, infeasible."""
+    params = make_params(jax.random.key(20), 8)
+    candidates = jax.vmap(partial(box_sampler, None, m=6))(jax.random.split(jax.random.key(21), 8))
+    going = jnp.zeros(8, bool).at[5].set(True)
+    evaluate = jax.jit(partial(ga._evaluate_going, sphere_fitness, params_axis=0, chunks=4))
+    fitness, feasible = evaluate(params, candidates=candidates, going=going)
+    for run in range(8):
+        alone, alone_feasible = ga._evaluate(partial(sphere_fitness, take(params, run)),
+                                             candidates[run])
+        assert alone_feasible.any()  # so that an evaluated run is told from a skipped one
+        if run in (0, 5):
+            np.testing.assert_array_equal(fitness[run], alone)
+            np.testing.assert_array_equal(feasible[run], alone_feasible)
+        else:
+            assert np.isinf(np.asarray(fitness[run])).all() and not feasible[run].any()
+    none, _ = evaluate(params, candidates=candidates, going=jnp.zeros(8, bool))
+    assert np.isinf(np.asarray(none)).all()
+    with pytest.raises(ParameterError, match="chunks"):
+        ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
+                       LO, HI, PERIODIC, SHORT, chunks=0)
+
+
 def test_same_key_is_bit_identical_other_key_differs():
     params = take(make_params(jax.random.key(8), 1), 0)
     first = evolve_short(jax.random.key(9), params)
