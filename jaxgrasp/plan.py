@@ -429,7 +429,7 @@ class Summary(_Record):
             regrasps=get("regrasps"),
             gaiting_steps=get("gaiting_steps"),
             limits=tuple(Limit.from_json(lim) for lim in get("limits")),
-            planning_time_s=_float(get("planning_time_s")),
+            planning_time_s=_float(d.get("planning_time_s")),  # NaN: untimed (timed=False)
             completed=d.get("completed", False),
             failure=d.get("failure"),
         )

@@ -34,6 +34,7 @@ import dataclasses
 import itertools
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -140,6 +141,15 @@ def _canonical(value):
     """``value`` as its JSON round trip (tuples as lists, numpy as Python), to compare."""
     to_python = lambda x: x.tolist() if isinstance(x, np.ndarray | np.generic) else str(x)
     return json.loads(json.dumps(value, default=to_python))
+
+
+def _stale_temporaries(out_dir: Path) -> list[Path]:
+    """The temporaries of this folder's sweep files (``atomic_write``'s ``.NAME.*.tmp``) that
+    a process killed mid-write left; no other file."""
+    chunk = re.escape(_CHUNK_PATTERN.format(0)).replace("00000", r"\d{5}")
+    files = "|".join([re.escape(CONFIG_FILE), re.escape(RESULTS_FILE), chunk])
+    names = re.compile(rf"\.({files})\..*\.tmp")
+    return [path for path in out_dir.glob(".*.tmp") if names.fullmatch(path.name)]
 
 
 def _open_folder(out_dir: Path, config: dict) -> None:
@@ -290,7 +300,7 @@ def sweep(
         "metadata": metadata,
     })
     _open_folder(out_dir, config)
-    for stale in out_dir.glob(".*.tmp"):  # left by a process killed mid-write
+    for stale in _stale_temporaries(out_dir):
         stale.unlink(missing_ok=True)
 
     plan = plan_chunks(points, chunk_size, static)

@@ -89,6 +89,9 @@ def test_untimed_json_leaves_out_only_the_planning_time():
     timed, untimed = plan.to_json(), plan.to_json(timed=False)
     assert timed["summary"].pop("planning_time_s") == 1.25
     assert untimed == timed
+    back = Plan.from_json(json.loads(json.dumps(untimed, allow_nan=False)))
+    assert math.isnan(back.summary.planning_time_s)
+    assert back.to_json(timed=False) == untimed
 
 
 def test_required_json_keys_are_present():

@@ -120,9 +120,15 @@ def test_resume_runs_only_missing_chunks(reference, tmp_path):
         resumed_calls.append(1)
         return _demo(params, keys)
 
+    # temporaries a killed write left go, other hidden files stay
+    stale = [tmp_path / ".chunk_00002.npz.x1y2.tmp", tmp_path / f".{sweep.RESULTS_FILE}.a.tmp"]
+    kept = [tmp_path / ".notes.tmp", tmp_path / ".chunk_2.npz.a.tmp"]
+    for path in stale + kept:
+        path.write_text("x")
     resumed = sweep.sweep(GRID, counting, tmp_path, chunk_size=4, base_key=7, progress=False)
     assert len(resumed_calls) == 1  # 3 chunks, 2 already saved
     assert _equal_tables(table, resumed)
+    assert not any(path.exists() for path in stale) and all(path.exists() for path in kept)
 
 
 @pytest.mark.parametrize(
