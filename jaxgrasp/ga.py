@@ -722,7 +722,8 @@ def evolve_many(
 
     Returns a ``GAResult`` whose fields have a leading (R,) axis.
     """
-    chunks = default_chunks(keys.shape[0] * config.n_children) if chunks is None else chunks
+    if chunks is None:
+        chunks = default_chunks(keys.shape[0] * config.n_children, params_axis is None)
     if chunks < 1:
         raise ParameterError(f"chunks must be >= 1, got {chunks}")
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
@@ -750,17 +751,24 @@ def evolve_many(
 
 #: Fewest rows per group of `default_chunks`, by backend: a smaller group's fitness call costs
 #: more in fixed overhead than the finished runs it leaves out save. Measured, paper GA on the
-#: cylinder, 100 generations: H100, 10,000 runs (240,000 rows a round): 2 groups 9.62 s, 4
-#: 9.91 s, 8 11.11 s, 1 11.29 s; this 2-core CPU: 8 runs (192 rows) 1.28 s in 4 groups
-#: against 1.12 s in one, 64 runs 4.62 s in 2 groups against 6.15 s in one.
+#: cylinder, 100 generations (`benchmarks/README.md`): H100, 10,000 runs (240,000 rows a
+#: round): 2 groups 9.62 s, 4 9.91 s, 8 11.11 s, 1 11.29 s; this 2-core CPU: 8 runs (192
+#: rows) 1.28 s in 4 groups against 1.12 s in one, 64 runs 4.62 s in 2 groups against 6.15 s.
 GROUP_ROWS = {"cpu": 512, "gpu": 100_000}
 MAX_GROUPS = 4
 
 
-def default_chunks(rows: int) -> int:
-    """Groups for a round of ``rows`` rows (all runs): as many as keep `GROUP_ROWS` rows each,
-    1 to `MAX_GROUPS`, for the default backend."""
-    least = GROUP_ROWS["gpu" if backend.on_gpu() else "cpu"]
+def default_chunks(rows: int, shared_params: bool = True) -> int:
+    """Groups for a round of ``rows`` rows (all runs), for the default backend: as many as keep
+    `GROUP_ROWS` rows each, 1 to `MAX_GROUPS`. On a CPU, runs with their own params take one
+    group: a group gathers its runs' params leaf by leaf, and on the planner's batch of 20
+    runs (480 rows a round) 2 groups took 4.37 s and 5 groups 6.21 s against 3.57 s in one."""
+    if backend.on_gpu():
+        least = GROUP_ROWS["gpu"]
+    elif shared_params:
+        least = GROUP_ROWS["cpu"]
+    else:
+        return 1
     return max(1, min(MAX_GROUPS, rows // least))
 
 

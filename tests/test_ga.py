@@ -254,6 +254,13 @@ def test_only_groups_holding_a_going_run_are_evaluated():
                        LO, HI, PERIODIC, SHORT, chunks=0)
 
 
+def test_default_groups_by_rows_and_params():
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU group sizes")
+    assert [ga.default_chunks(rows) for rows in (192, 1536, 12_288, 240_000)] == [1, 3, 4, 4]
+    assert ga.default_chunks(12_288, shared_params=False) == 1
+
+
 def test_same_key_is_bit_identical_other_key_differs():
     params = take(make_params(jax.random.key(8), 1), 0)
     first = evolve_short(jax.random.key(9), params)
