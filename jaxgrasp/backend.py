@@ -1,4 +1,6 @@
-"""Forms of loops and batches chosen per backend (read at trace time: the default backend).
+"""Forms of loops and batches chosen per backend (read at trace time: the default backend,
+not the devices an array is committed to, so a CPU-placed jit on a GPU host takes the GPU's
+forms: the same results, another speed).
 
 A GPU launches a loop step's kernels from the host, its state in device memory between
 steps: a loop that tests convergence copies the test to the host at every step, while one

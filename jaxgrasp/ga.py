@@ -722,10 +722,12 @@ def evolve_many(
 
     Returns a ``GAResult`` whose fields have a leading (R,) axis.
     """
+    n_runs = keys.shape[0]
     if chunks is None:
-        chunks = default_chunks(keys.shape[0] * config.n_children, params_axis is None)
-    if chunks < 1:
-        raise ParameterError(f"chunks must be >= 1, got {chunks}")
+        chunks = default_chunks(n_runs * config.n_children, params_axis is None)
+    if not isinstance(chunks, int | np.integer) or chunks < 1:
+        raise ParameterError(f"chunks must be an int >= 1, got {chunks!r}")
+    chunks = min(int(chunks), max(n_runs, 1))
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
     lo_axis, hi_axis = bound_axis(lo), bound_axis(hi)
     states = jax.vmap(init, in_axes=(0, lo_axis, hi_axis, None, None))(

@@ -146,7 +146,7 @@ def _canonical(value):
 def _stale_temporaries(out_dir: Path) -> list[Path]:
     """The temporaries of this folder's sweep files (``atomic_write``'s ``.NAME.*.tmp``) that
     a process killed mid-write left; no other file."""
-    chunk = re.escape(_CHUNK_PATTERN.format(0)).replace("00000", r"\d{5}")
+    chunk = re.escape(_CHUNK_PATTERN.format(0)).replace("00000", r"\d{5,}")
     files = "|".join([re.escape(CONFIG_FILE), re.escape(RESULTS_FILE), chunk])
     names = re.compile(rf"\.({files})\..*\.tmp")
     return [path for path in out_dir.glob(".*.tmp") if names.fullmatch(path.name)]

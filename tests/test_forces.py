@@ -172,7 +172,8 @@ def test_untested_steps_change_no_solution(cone):
     at XLA's default optimisation here, to float32 rounding under the tests' -O0 (another
     program), where an infeasible grasp's last iterate may differ."""
     args = [np.asarray(a, np.float32) for a in random_instances()[:5]]
-    tested = batch_solver(cone)(*args)
+    tested = jax.jit(jax.vmap(functools.partial(
+        contact_forces, config=ForceConfig(cone=cone, untested_steps=0))))(*args)
     status, t1 = np.asarray(tested.status), np.asarray(tested.t1)
     for untested in (8, 32):
         config = ForceConfig(cone=cone, untested_steps=untested)

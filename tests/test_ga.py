@@ -88,11 +88,11 @@ def assert_states_equal(a, b):
         np.testing.assert_array_equal(as_numbers(x), as_numbers(y))
 
 
-def evolve_batch(config):
+def evolve_batch(config, chunks=None):
     """Runs in one call; ``lo`` is shared (D,) or per run (R, D)."""
     return jax.jit(
         lambda keys, params, lo: ga.evolve_many(
-            keys, sphere_fitness, params, box_sampler, lo, HI, PERIODIC, config
+            keys, sphere_fitness, params, box_sampler, lo, HI, PERIODIC, config, chunks=chunks
         )
     )
 
@@ -130,7 +130,8 @@ def thousand_runs():
     params = make_params(jax.random.key(10), 1000)
     keys = ga.run_keys(jax.random.key(11), 1000)
     per_run_lo = np.broadcast_to(LO, (1000, 7))  # bounds may vary per run: (R, D)
-    return keys, params, jax.device_get(evolve_batch(SHORT)(keys, params, per_run_lo))
+    # in 3 groups (334 runs each, the last short): the runs alone are the reference
+    return keys, params, jax.device_get(evolve_batch(SHORT, chunks=3)(keys, params, per_run_lo))
 
 
 def test_paper_ga_converges_to_the_known_constrained_optimum(paper_runs):
@@ -216,13 +217,15 @@ def test_thousand_runs_in_one_call_equal_runs_alone(thousand_runs):
 
 
 def test_runs_in_one_call_by_groups_equal_one_group_of_all_runs(paper_runs):
-    """``chunks`` only changes which finished runs are evaluated, not what a run does."""
-    params, grouped = paper_runs
+    """``chunks`` only changes which finished runs are evaluated, not what a run does: 16
+    runs (one with nothing feasible, done after its initial rounds) in 1 and in 3 groups."""
+    params, _ = paper_runs
+    params = {**params, "radius": params["radius"].at[5].set(-1.0)}
     keys = ga.run_keys(jax.random.key(3), 16)
-    whole = jax.jit(lambda keys, params: ga.evolve_many(
-        keys, sphere_fitness, params, box_sampler, LO, HI, PERIODIC, PAPER, chunks=1))(
-        keys, params)
-    assert len(set(np.asarray(grouped.generations).tolist())) > 1  # runs stop at other rounds
+    assert ga.default_chunks(16 * PAPER.n_children, shared_params=False) == 1
+    whole, grouped = (evolve_batch(PAPER, chunks)(keys, params, LO) for chunks in (1, 3))
+    assert not grouped.feasible_found[5] and grouped.feasible_found.sum() == 15
+    assert len(set(np.asarray(grouped.generations).tolist())) > 2  # runs stop at other rounds
     for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(whole), strict=True):
         if np.issubdtype(a.dtype, np.floating):
             np.testing.assert_allclose(a, b, rtol=BATCH_RTOL)
