@@ -9,7 +9,8 @@ normalisation bounds estimated as `make_problem` does):
    (``--quick``: 16): compile, run time, runs/s and evaluations/s, rounds per run; its
    evaluation split into ``--chunks`` groups of runs (default ``ga.default_chunks``), and
    again into ``--baseline-chunks`` (default 1: every run evaluated at every round) in the
-   same process, for ``speedup_vs_baseline_chunks``;
+   same process, for ``speedup_vs_baseline_chunks``; with ``--to-convergence`` the R runs
+   once more, to the paper's stability stop (``batched_to_convergence``);
 3. pygad (the ``bench`` extra; skipped when not installed) with the paper's sizes (24
    individuals, 12 parents, 6 elites, mutation probability 0.25) driving the NumPy reference
    evaluator (`benchmarks/reference.py`): the wall time to reach the median fitness of (1),
@@ -83,10 +84,13 @@ def converged_synthesis(problem, seeds: int) -> dict:
             "loadavg": os.getloadavg()[0]}
 
 
-def batched_runs(problem, runs: int, chunks: int | None) -> dict:
-    """`runs` syntheses of exactly GENERATIONS generations in one compiled call, a round's
-    evaluation split into `chunks` groups of runs (`ga.evolve_many`; None: its default)."""
-    config = ga.GAConfig.paper().replace(max_generations=GENERATIONS, stable_generations=0)
+def batched_runs(problem, runs: int, chunks: int | None, converged: bool = False) -> dict:
+    """`runs` syntheses of exactly GENERATIONS generations (`converged`: the paper's GA to its
+    stability stop) in one compiled call, a round's evaluation split into `chunks` groups of
+    runs (`ga.evolve_many`; None: its default)."""
+    config = ga.GAConfig.paper()
+    if not converged:
+        config = config.replace(max_generations=GENERATIONS, stable_generations=0)
     chunks = ga.default_chunks(runs * config.n_children) if chunks is None else chunks
     keys = ga.run_keys(jax.random.key(2), runs)
     start = time.perf_counter()
@@ -98,7 +102,12 @@ def batched_runs(problem, runs: int, chunks: int | None) -> dict:
     evaluations = int(np.sum(np.asarray(out.evaluations)))
     rounds = np.asarray(out.evaluations) // config.n_children
     fitness = np.asarray(out.evaluation.fitness)
-    return {"runs": runs, "generations": GENERATIONS, "chunks": chunks,
+    generations = np.asarray(out.generations)
+    return {"runs": runs, "generations": GENERATIONS if not converged else "to convergence",
+            "generations_per_run": {"median": float(np.median(generations)),
+                                    "min": int(generations.min()),
+                                    "max": int(generations.max())},
+            "chunks": chunks,
             "compile_and_first_run_s": compile_s,
             "run_s": run_s, "runs_per_s": runs / run_s, "evaluations": evaluations,
             "crossover_rounds": config.crossover_rounds,
@@ -182,6 +191,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--chunks", type=int,
                         help="groups of runs a round's evaluation is split into (default: "
                              "ga.default_chunks)")
+    parser.add_argument("--to-convergence", action="store_true",
+                        help="also run the batched runs to convergence (the paper's stability "
+                             "stop; issue 7's target: 10,000 in 10 s on an H100)")
     parser.add_argument("--baseline-chunks", type=int, default=1,
                         help="the batched runs again with this many groups, in the same process, "
                              "for the ratio (default 1: every run evaluated every round; 0: skip)")
@@ -205,9 +217,17 @@ def main(argv=None) -> dict:
         batched.append(base)
         print(f"synthesize_many, chunks={base['chunks']}: {runs} runs in {base['run_s']:.2f} s",
               flush=True)
+    if args.to_convergence:
+        converged = batched_runs(problem, runs, args.chunks, converged=True)
+        payload["batched_to_convergence"] = converged
+        batched.append(converged)
+        print(f"synthesize_many to convergence: {runs} runs in {converged['run_s']:.2f} s",
+              flush=True)
+    span = lambda b: (f"{b['generations']} gen" if isinstance(b["generations"], int)
+                      else b["generations"])
     rows = [{"what": "synthesize (converged)", "compile_s": single["compile_s"],
              "run_s": single["run_s"], "fitness": single["median_fitness"]}] + [
-            {"what": f"synthesize_many R={runs} x {GENERATIONS} gen, chunks={b['chunks']}",
+            {"what": f"synthesize_many R={runs}, {span(b)}, chunks={b['chunks']}",
              "compile_s": b["compile_and_first_run_s"], "run_s": b["run_s"],
              "fitness": b["median_fitness"]} for b in batched]
     if pygad is not None:
