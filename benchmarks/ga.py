@@ -7,8 +7,8 @@ normalisation bounds estimated as `make_problem` does):
    apart, the median over ``--seeds`` keys of the run time (target: 50 ms on the 2-core CPU);
 2. ``synthesize_many`` of R runs of exactly 100 generations (stability test off), R = 10,000
    (``--quick``: 16): compile, run time, runs/s and evaluations/s, rounds per run; its
-   evaluation split into ``--chunks`` groups of runs (default ``ga.default_chunks``), and
-   again into ``--baseline-chunks`` (default 1: every run evaluated at every round) in the
+   evaluation split into ``--chunks`` calls (default ``ga.default_chunks``), and again into
+   ``--baseline-chunks`` (default 1: every row of every run evaluated at every round) in the
    same process, for ``speedup_vs_baseline_chunks``; with ``--to-convergence`` the R runs
    once more, to the paper's stability stop (``batched_to_convergence``);
 3. pygad (the ``bench`` extra; skipped when not installed) with the paper's sizes (24
@@ -86,8 +86,8 @@ def converged_synthesis(problem, seeds: int) -> dict:
 
 def batched_runs(problem, runs: int, chunks: int | None, converged: bool = False) -> dict:
     """`runs` syntheses of exactly GENERATIONS generations (`converged`: the paper's GA to its
-    stability stop) in one compiled call, a round's evaluation split into `chunks` groups of
-    runs (`ga.evolve_many`; None: its default)."""
+    stability stop) in one compiled call, a round's evaluation split into `chunks` calls
+    (`ga.evolve_many`; None: its default)."""
     config = ga.GAConfig.paper()
     if not converged:
         config = config.replace(max_generations=GENERATIONS, stable_generations=0)
@@ -189,14 +189,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--runs", type=int, help="batched runs (default 16 quick, 10,000 full)")
     parser.add_argument("--cap", type=float, help="pygad time cap in s (60 quick, 600 full)")
     parser.add_argument("--chunks", type=int,
-                        help="groups of runs a round's evaluation is split into (default: "
+                        help="calls a round's evaluation is split into (default: "
                              "ga.default_chunks)")
     parser.add_argument("--to-convergence", action="store_true",
                         help="also run the batched runs to convergence (the paper's stability "
                              "stop; issue 7's target: 10,000 in 10 s on an H100)")
     parser.add_argument("--baseline-chunks", type=int, default=1,
-                        help="the batched runs again with this many groups, in the same process, "
-                             "for the ratio (default 1: every run evaluated every round; 0: skip)")
+                        help="the batched runs again in this many calls a round, in the same "
+                             "process, for the ratio (default 1: every row evaluated every "
+                             "round; 0: skip)")
     args = parser.parse_args(argv)
     runs = args.runs or (16 if args.quick else 10_000)
     cap = args.cap or (60.0 if args.quick else 600.0)

@@ -500,10 +500,13 @@ def _propose(state: GAState, sample_fn: SampleFn, space: _Space,
     padded = jnp.concatenate([mutants, population[: rows - mutants.shape[0]]])
     candidates = jnp.where(initialising, drawn,
                            jnp.where(crossing, pairs.reshape(rows, -1), padded))
+    # a mutation round counts only its picked mutants' fitness
+    mutated = jnp.concatenate([picked, jnp.zeros(rows - picked.shape[0], bool)])
+    needed = initialising | crossing | mutated
     return candidates, dict(initialising=initialising, crossing=crossing, drawn=drawn,
                             pairs=pairs, children=children, child_fitness=child_fitness,
                             population=population, fitness=fitness, mutants=mutants,
-                            picked=picked)
+                            picked=picked, needed=needed)
 
 
 def _merged(state: GAState, children, child_fitness, config: GAConfig):
@@ -696,17 +699,18 @@ def evolve_many(
     ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone.
 
     Each run is in its own phase (initial draws, crossover, mutation) at each round; the loop
-    of rounds goes on until the slowest run stops, finished runs frozen. The fitness calls of
-    a round are made only for the runs still going (`_evaluate_going`): the runs are split
-    into ``chunks`` groups of ``ceil(R / chunks)``, the going ones first, and only the groups
-    holding a going run are evaluated, so the slow runs' last rounds cost a fraction of a
-    round of all runs (rounds per run vary: 214 to 387 for 100 generations of the paper's GA
-    on the cylinder, 10,000 runs). ``chunks = 1`` evaluates every run at every round (one
-    call of R x ``n_children`` rows). ``evaluations`` counts a run's own rows. A run's floats
-    may differ by rounding from the run alone and with ``chunks`` (XLA compiles the fitness
-    call of another batch shape in another loop), and where that flips a verdict at a
-    constraint boundary the run's trajectory differs from there on; a given call is
-    deterministic.
+    of rounds goes on until the slowest run stops, finished runs frozen. A round's fitness
+    calls are made only for the rows whose fitness counts (`_evaluate_needed`): the going
+    runs' rows, but in a mutation round only its picked mutants (a quarter of the rows with
+    the paper's P_M). They go in calls of ``ceil(R n_children / chunks)`` rows, as many calls
+    as they fill, so the slow runs' last rounds and the mutation rounds cost a fraction of a
+    round of all rows (rounds per run vary: 214 to 387 for 100 generations of the paper's GA
+    on the cylinder, 10,000 runs; 64 to 476 in the planner's batches). ``chunks = 1``
+    evaluates every row of every run at every round (one call of R x ``n_children`` rows).
+    ``evaluations`` counts a run's rounds' rows, as `evolve` does. A run's floats may differ
+    by rounding from the run alone and with ``chunks`` (XLA compiles the fitness call of
+    another batch shape in another loop), and where that flips a verdict at a constraint
+    boundary the run's trajectory differs from there on; a given call is deterministic.
 
     Args:
       keys: one key per run (see ``run_keys``). Shape: (R,) typed keys or (R, 2) raw keys.
@@ -718,16 +722,16 @@ def evolve_many(
       periodic: Shape: (D,) bool.
       config: the GA's parameters.
       params_axis: 0 (per-run params) or None (shared).
-      chunks: groups of runs the fitness calls are split into (>= 1); None: `default_chunks`.
+      chunks: calls a round of all rows is split into (>= 1); None: `default_chunks`.
 
     Returns a ``GAResult`` whose fields have a leading (R,) axis.
     """
     n_runs = keys.shape[0]
     if chunks is None:
-        chunks = default_chunks(n_runs * config.n_children, params_axis is None)
+        chunks = default_chunks(n_runs * config.n_children)
     if not isinstance(chunks, int | np.integer) or chunks < 1:
         raise ParameterError(f"chunks must be an int >= 1, got {chunks!r}")
-    chunks = min(int(chunks), max(n_runs, 1))
+    chunks = min(int(chunks), max(n_runs * config.n_children, 1))
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
     lo_axis, hi_axis = bound_axis(lo), bound_axis(hi)
     states = jax.vmap(init, in_axes=(0, lo_axis, hi_axis, None, None))(
@@ -741,7 +745,8 @@ def evolve_many(
         candidates, proposals = jax.vmap(propose, in_axes=(0, params_axis, lo_axis, hi_axis))(
             states, params, lo, hi)
         going = ~states.done
-        scores = _evaluate_going(fitness_fn, params, params_axis, candidates, going, chunks)
+        scores = _evaluate_needed(fitness_fn, params, params_axis, candidates,
+                                  proposals["needed"] & going[:, None], chunks)
         after = jax.vmap(partial(_accept, config=config))(states, proposals, *scores)
         freeze = lambda old, new: jnp.where(
             going.reshape(going.shape + (1,) * (new.ndim - 1)), new, old)
@@ -751,53 +756,56 @@ def evolve_many(
     return jax.vmap(result)(states)
 
 
-#: Fewest rows per group of `default_chunks`, by backend: a smaller group's fitness call costs
-#: more in fixed overhead than the finished runs it leaves out save. Measured, paper GA on the
-#: cylinder, 100 generations (`benchmarks/README.md`): H100, 10,000 runs (240,000 rows a
-#: round): 2 groups 9.62 s, 4 9.91 s, 8 11.11 s, 1 11.29 s; this 2-core CPU: 8 runs (192
-#: rows) 1.28 s in 4 groups against 1.12 s in one, 64 runs 4.62 s in 2 groups against 6.15 s.
-GROUP_ROWS = {"cpu": 512, "gpu": 100_000}
-MAX_GROUPS = 4
+#: Fewest rows per fitness call of `default_chunks`, by backend: a smaller call costs more in
+#: fixed overhead than the rows it leaves out save. Measured, paper GA, 100 generations
+#: (`benchmarks/README.md`): H100, 10,000 runs on the cylinder (240,000 rows a round), in
+#: groups of runs: 2 groups 9.62 s, 4 9.91 s, 8 11.11 s, 1 11.29 s; this 2-core CPU, 64 runs
+#: on the cylinder (1,536 rows): 4 calls 3.37 s, 2 4.45 s, 1 5.01 s; the planner's batches of
+#: 20 runs with their own problems (480 rows): 4 calls 1.6x faster than one in all, 8 calls as 4.
+CALL_ROWS = {"cpu": 120, "gpu": 100_000}
+MAX_CALLS = 4
 
 
-def default_chunks(rows: int, shared_params: bool = True) -> int:
-    """Groups for a round of ``rows`` rows (all runs), for the default backend: as many as keep
-    `GROUP_ROWS` rows each, 1 to `MAX_GROUPS`. On a CPU, runs with their own params take one
-    group: on the planner's batch of 20 runs (480 rows a round) each extra group cost 3.2 ms
-    a round (2 groups 4.37 s, 5 groups 6.21 s, one 3.57 s)."""
-    if backend.on_gpu():
-        least = GROUP_ROWS["gpu"]
-    elif shared_params:
-        least = GROUP_ROWS["cpu"]
-    else:
-        return 1
-    return max(1, min(MAX_GROUPS, rows // least))
+def default_chunks(rows: int) -> int:
+    """Fitness calls for a round of ``rows`` rows (all runs), for the default backend: as many
+    as keep `CALL_ROWS` rows each, 1 to `MAX_CALLS`."""
+    least = CALL_ROWS["gpu" if backend.on_gpu() else "cpu"]
+    return max(1, min(MAX_CALLS, rows // least))
 
 
-def _evaluate_going(fitness_fn, params, params_axis, candidates, going, chunks):
-    """`_evaluate` of each run's candidates (R, M, D) by its own ``params``, for the groups of
-    ``ceil(R / chunks)`` runs that hold a going run (the going runs first); the others get
+def _evaluate_needed(fitness_fn, params, params_axis, candidates, needed, chunks):
+    """`_evaluate` of the rows whose fitness counts (``needed`` (R, M): the going runs' rows
+    but a mutation round's unpicked mutants and padding), each by its run's ``params``, in
+    calls of ``ceil(R M / chunks)`` rows, as many as the counted rows fill; the other rows get
     fitness ``inf``, infeasible. Returns (fitness (R, M), feasible (R, M))."""
     n_runs, rows = candidates.shape[:2]
     evaluate = jax.vmap(lambda p, x: _evaluate(partial(fitness_fn, p), x),
                         in_axes=(params_axis, 0))
     if chunks == 1:
         return evaluate(params, candidates)
-    size = -(-n_runs // chunks)
-    order = jnp.argsort(~going, stable=True)  # the going runs first
-    order = jnp.concatenate([order, jnp.full(size * chunks - n_runs, n_runs, order.dtype)])
-    n_groups = (jnp.sum(going, dtype=jnp.int32) + size - 1) // size
+    total = n_runs * rows
+    size = -(-total // chunks)
+    flat = needed.reshape(total)
+    order = jnp.argsort(~flat, stable=True)  # the counted rows first
+    order = jnp.concatenate([order, jnp.full(size * chunks - total, total, order.dtype)])
+    n_calls = (jnp.sum(flat, dtype=jnp.int32) + size - 1) // size
+    x = candidates.reshape((total,) + candidates.shape[2:])
 
-    def group(i, scores):
-        runs = jax.lax.dynamic_slice_in_dim(order, i * size, size)  # n_runs: padding
-        valid = jnp.minimum(runs, n_runs - 1)
-        run_params = params if params_axis is None else jax.tree.map(lambda a: a[valid], params)
-        fitness, feasible = evaluate(run_params, candidates[valid])
-        return (scores[0].at[runs].set(fitness, mode="drop"),
-                scores[1].at[runs].set(feasible, mode="drop"))
+    def call(i, scores):
+        index = jax.lax.dynamic_slice_in_dim(order, i * size, size)  # total: padding
+        valid = jnp.minimum(index, total - 1)
+        if params_axis is None:
+            fitness, feasible = _evaluate(partial(fitness_fn, params), x[valid])
+        else:
+            row_params = jax.tree.map(lambda a: a[valid // rows], params)
+            fitness, feasible = evaluate(row_params, x[valid][:, None])
+            fitness, feasible = fitness[:, 0], feasible[:, 0]
+        return (scores[0].at[index].set(fitness, mode="drop"),
+                scores[1].at[index].set(feasible, mode="drop"))
 
-    empty = (jnp.full((n_runs, rows), jnp.inf, candidates.dtype), jnp.zeros((n_runs, rows), bool))
-    return jax.lax.fori_loop(0, n_groups, group, empty)
+    empty = (jnp.full((total,), jnp.inf, candidates.dtype), jnp.zeros((total,), bool))
+    fitness, feasible = jax.lax.fori_loop(0, n_calls, call, empty)
+    return fitness.reshape(n_runs, rows), feasible.reshape(n_runs, rows)
 
 
 def run_keys(key: jax.Array, n_runs: int) -> jax.Array:

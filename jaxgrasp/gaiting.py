@@ -595,9 +595,8 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     arithmetic in another order, and the GA's choices then part (on this CPU two small plans'
     joint batch gave bit-identical plans, four demo plans' did not). Its `planning_time_s` is
     the wall time from its start to its end, the other plans' rounds included. On a GPU the
-    rows of the joint batch run side by side; on a CPU the batch costs its rows times its
-    slowest run's rounds (its runs have their own problems: `ga.default_chunks` keeps them in
-    one group), so joining plans does not gain there.
+    rows of the joint batch run side by side; on a CPU the batch costs about its counted rows
+    (`ga.evolve_many`), so joining plans gains little there.
     """
     config = config or PlannerConfig()
     initial = [None] * len(problems) if initial is None else list(initial)

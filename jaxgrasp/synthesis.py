@@ -166,9 +166,10 @@ def synthesize_many(
 
     `keys`: Shape (R,) (e.g. `ga.run_keys(key, R)`). With `batched_problem`, every array leaf
     of `problem` has a leading (R,) axis (`stack_problems`): seeds, weights, μ, poses and sizes
-    of one shape kind then vary per run without recompiling. `chunks`: the groups of runs a
-    round's evaluation is split into, so that finished runs are not evaluated (1: every run
-    at every round, in one call; None: `ga.default_chunks`).
+    of one shape kind then vary per run without recompiling. `chunks`: the fitness calls a
+    round of all rows is split into, so that finished runs and unpicked mutants are not
+    evaluated (1: every row of every run at every round, in one call; None:
+    `ga.default_chunks`).
     """
     res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem, chunks)
     return _result(res, problem, batched_problem)

@@ -7,6 +7,7 @@ Objective: ``|p - p*|^2 + sum(1 - cos(theta - theta*))``; its constrained minimi
 closed form: ``p*`` projected onto the ball, ``theta*``, with value ``(|p*| - radius)_+^2``.
 """
 
+import dataclasses
 from functools import partial
 
 import jax
@@ -130,7 +131,7 @@ def thousand_runs():
     params = make_params(jax.random.key(10), 1000)
     keys = ga.run_keys(jax.random.key(11), 1000)
     per_run_lo = np.broadcast_to(LO, (1000, 7))  # bounds may vary per run: (R, D)
-    # in 3 groups (334 runs each, the last short): the runs alone are the reference
+    # in calls of 8,000 rows (3 a round at most): the runs alone are the reference
     return keys, params, jax.device_get(evolve_batch(SHORT, chunks=3)(keys, params, per_run_lo))
 
 
@@ -216,52 +217,79 @@ def test_thousand_runs_in_one_call_equal_runs_alone(thousand_runs):
                 np.testing.assert_array_equal(batched, single)
 
 
-def test_runs_in_one_call_by_groups_equal_one_group_of_all_runs(paper_runs):
-    """``chunks`` only changes which finished runs are evaluated, not what a run does: 16
-    runs (one with nothing feasible, done after its initial rounds) in 1 and in 3 groups."""
+def test_runs_with_only_counted_rows_evaluated_equal_every_row_evaluated(paper_runs):
+    """``chunks`` only changes which rows are evaluated (the going runs' counted ones), not
+    what a run does: 16 runs (one with nothing feasible, done after its initial rounds) with
+    every row evaluated (1 call) and only the counted rows (3 calls a round at most)."""
     params, _ = paper_runs
     params = {**params, "radius": params["radius"].at[5].set(-1.0)}
     keys = ga.run_keys(jax.random.key(3), 16)
-    assert ga.default_chunks(16 * PAPER.n_children, shared_params=False) == 1
-    whole, grouped = (evolve_batch(PAPER, chunks)(keys, params, LO) for chunks in (1, 3))
-    assert not grouped.feasible_found[5] and grouped.feasible_found.sum() == 15
-    assert len(set(np.asarray(grouped.generations).tolist())) > 2  # runs stop at other rounds
-    for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(whole), strict=True):
+    whole, counted = (evolve_batch(PAPER, chunks)(keys, params, LO) for chunks in (1, 3))
+    assert not counted.feasible_found[5] and counted.feasible_found.sum() == 15
+    assert len(set(np.asarray(counted.generations).tolist())) > 2  # runs stop at other rounds
+    for a, b in zip(jax.tree.leaves(counted), jax.tree.leaves(whole), strict=True):
         if np.issubdtype(a.dtype, np.floating):
             np.testing.assert_allclose(a, b, rtol=BATCH_RTOL)
         else:
             np.testing.assert_array_equal(a, b)
 
 
-def test_only_groups_holding_a_going_run_are_evaluated():
-    """8 runs in 4 groups of 2: run 5 alone goes on, so its group (run 5 and the first
-    finished run in the order, run 0) is evaluated; the other runs get inf, infeasible."""
+def row_sums(params, x):
+    """Always feasible: an evaluated row's fitness is finite, a skipped one's inf."""
+    return jnp.sum(x, axis=-1) + params["radius"], jnp.ones(x.shape[0], bool)
+
+
+def test_only_counted_rows_are_evaluated_in_calls_they_fill():
+    """8 runs of 6 rows in calls of 12 rows: the counted rows are evaluated by their own
+    run's params, in as many calls as they fill (8 counted: one call; 20: two); the rows left
+    out of every call get inf, infeasible."""
     params = make_params(jax.random.key(20), 8)
     candidates = jax.vmap(partial(box_sampler, None, m=6))(jax.random.split(jax.random.key(21), 8))
-    going = jnp.zeros(8, bool).at[5].set(True)
-    evaluate = jax.jit(partial(ga._evaluate_going, sphere_fitness, params_axis=0, chunks=4))
-    fitness, feasible = evaluate(params, candidates=candidates, going=going)
-    for run in range(8):
-        alone, alone_feasible = ga._evaluate(partial(sphere_fitness, take(params, run)),
-                                             candidates[run])
-        assert alone_feasible.any()  # so that an evaluated run is told from a skipped one
-        if run in (0, 5):
-            np.testing.assert_array_equal(fitness[run], alone)
-            np.testing.assert_array_equal(feasible[run], alone_feasible)
-        else:
-            assert np.isinf(np.asarray(fitness[run])).all() and not feasible[run].any()
-    none, _ = evaluate(params, candidates=candidates, going=jnp.zeros(8, bool))
-    assert np.isinf(np.asarray(none)).all()
+    evaluate = jax.jit(partial(ga._evaluate_needed, row_sums, params_axis=0, chunks=4))
+    one_call = np.zeros((8, 6), bool)
+    one_call[5], one_call[2, [0, 3]] = True, True  # 8 rows
+    two_calls = np.zeros((8, 6), bool)
+    two_calls[[1, 2, 6]] = True  # 18 rows
+    for needed, n_calls in ((one_call, 1), (two_calls, 2), (np.zeros((8, 6), bool), 0)):
+        fitness, feasible = evaluate(params, candidates=candidates, needed=needed)
+        evaluated = np.isfinite(np.asarray(fitness))
+        assert evaluated.sum() == 12 * n_calls and (np.asarray(feasible) == evaluated).all()
+        assert evaluated[needed].all()
+        for run in range(8):
+            alone, _ = ga._evaluate(partial(row_sums, take(params, run)), candidates[run])
+            np.testing.assert_array_equal(np.asarray(fitness[run])[evaluated[run]],
+                                          np.asarray(alone)[evaluated[run]])
     with pytest.raises(ParameterError, match="chunks"):
         ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
                        LO, HI, PERIODIC, SHORT, chunks=0)
 
 
-def test_default_groups_by_rows_and_params():
+def test_a_mutation_round_counts_only_its_picked_mutants():
+    """The rows a round's fitness counts: all rows of an initial or crossover round, the
+    picked mutants of a mutation round (P_M = 0.25: some of the 18, never the padding)."""
+    params = take(make_params(jax.random.key(8), 1), 0)
+    state = run_short(init_short(jax.random.key(9)), params, 3)
+    space = ga._space(LO, HI, PERIODIC)
+    sample = partial(box_sampler, params)
+    assert not state.initialising(SHORT)
+    crossing = dataclasses.replace(state, crossover_rounds=jnp.zeros((), jnp.int32),
+                                   filled=jnp.zeros((), jnp.int32))
+    _, proposal = ga._propose(crossing, sample, space, SHORT)
+    assert proposal["crossing"] and proposal["needed"].all()
+    mutating = dataclasses.replace(state, filled=jnp.asarray(SHORT.n_children // 2, jnp.int32))
+    _, proposal = ga._propose(mutating, sample, space, SHORT)
+    picked = np.asarray(proposal["picked"])
+    assert not proposal["crossing"] and 0 < picked.sum() < picked.size
+    padding = np.zeros(SHORT.n_children - picked.size, bool)
+    np.testing.assert_array_equal(proposal["needed"], np.r_[picked, padding])
+    _, proposal = ga._propose(init_short(jax.random.key(9)), sample, space, SHORT)
+    assert proposal["initialising"] and proposal["needed"].all()
+
+
+def test_default_calls_by_rows():
     if jax.default_backend() != "cpu":
-        pytest.skip("CPU group sizes")
-    assert [ga.default_chunks(rows) for rows in (192, 1536, 12_288, 240_000)] == [1, 3, 4, 4]
-    assert ga.default_chunks(12_288, shared_params=False) == 1
+        pytest.skip("CPU call sizes")
+    assert [ga.default_chunks(rows) for rows in (96, 192, 480, 1536, 240_000)] == [1, 1, 4, 4, 4]
 
 
 def test_same_key_is_bit_identical_other_key_differs():
