@@ -20,6 +20,11 @@ scores below 0 in that term. An infeasible grasp has F = +inf and at least one r
 Beyond the paper (the planner's lookahead): a problem with H ahead poses of its task adds
 A4·(1 − reach/H), where `reach` counts the poses the grasp follows before a finger's IK fails
 or a joint comes to its limit, so that the GA prefers grasps that let the task go on.
+
+`evaluate_one` is two stages: `screen_one` (decoding, rays, IK, joint limits, collisions,
+forbidden regions, force closure) and `finish_one` (the force QP, T1-T3, the gait's holds,
+the lookahead, the fitness). The GA's fitness finishes only the grasps that pass the screening
+(`synthesis.population_fitness`); `evaluate` finishes all, with every reason that applies.
 """
 
 from __future__ import annotations
@@ -127,11 +132,11 @@ def holding(problem, points: jnp.ndarray, normals: jnp.ndarray):
     return holds, margin, qp.forces
 
 
-def _holds_fail(problem, contacts: chrom.Contacts) -> jnp.ndarray:
-    """Whether an active grasp of `problem.holds` (gait intermediates) cannot hold. Shape ()."""
-    pool_p = jnp.concatenate([contacts.points, problem.kept_points, problem.leaving_point[None]])
-    pool_n = jnp.concatenate([contacts.normals, problem.kept_normals,
-                              problem.leaving_normal[None]])
+def _holds_fail(problem, points: jnp.ndarray, normals: jnp.ndarray) -> jnp.ndarray:
+    """Whether an active grasp of `problem.holds` (gait intermediates) cannot hold, with the
+    new contacts `points`, `normals` (object frame, (3, 3) each). Shape ()."""
+    pool_p = jnp.concatenate([points, problem.kept_points, problem.leaving_point[None]])
+    pool_n = jnp.concatenate([normals, problem.kept_normals, problem.leaving_normal[None]])
     ok = jax.vmap(lambda rows: holding(problem, pool_p[rows], pool_n[rows])[0])(problem.holds)
     return jnp.any(problem.holds_active & ~ok)
 
@@ -190,6 +195,17 @@ def capsule_clearances(problem, caps: hand.Capsules, touching: jnp.ndarray):
     return jnp.min(obj_gap), jnp.min(finger_gap), jnp.min(palm_gap)
 
 
+def _flag(name: str, cond) -> jnp.ndarray:
+    return jnp.where(cond, REASON_BIT[name], 0).astype(jnp.int32)
+
+
+def _finger_arrays(problem, fingers):
+    """The fingers' tip radii (3,) and joint limits (3, J), in the problem's dtype (the hand's
+    arrays are float64 NumPy: x64 or not)."""
+    dtype, kin = problem.q_rest.dtype, problem.kin
+    return tuple(jnp.asarray(a, dtype)[fingers] for a in (kin.tip_radius, kin.q_lo, kin.q_hi))
+
+
 def evaluate_contacts(
     problem, fingers, contacts: chrom.Contacts, q_init: jnp.ndarray | None = None
 ) -> Evaluation:
@@ -199,15 +215,18 @@ def evaluate_contacts(
     The problem's `kept` roles start from their posture in `q_rest` (at a regrasp, the hand's
     current one), so a finger that keeps its contact keeps its posture.
     """
+    return _finish_contacts(problem, fingers, _screen_contacts(problem, fingers, contacts, q_init))
+
+
+def _screen_contacts(problem, fingers, contacts: chrom.Contacts, q_init) -> Evaluation:
+    """The checks of `evaluate_contacts` before the force QP: rays, IK, joint limits,
+    collisions, forbidden regions, force closure. Its reasons are theirs; the fitness is inf
+    and the QP's and manipulability's fields are zero until `_finish_contacts`."""
     obj, kin = problem.obj, problem.kin
-    # The hand's arrays are float64 NumPy: take them in the problem's dtype (x64 or not).
-    dtype = problem.q_rest.dtype
-    radius, lo, hi = (jnp.asarray(a, dtype)[fingers] for a in (kin.tip_radius, kin.q_lo, kin.q_hi))
+    radius, lo, hi = _finger_arrays(problem, fingers)
     q_mid = 0.5 * (lo + hi)
     bits = jnp.zeros((), jnp.int32)
-
-    def flag(name, cond):
-        return jnp.where(cond, REASON_BIT[name], 0).astype(jnp.int32)
+    flag = _flag
 
     points_h = jax.vmap(partial(objects.to_hand, obj))(contacts.points)
     normals_h = jax.vmap(partial(objects.rotate_to_hand, obj))(contacts.normals)
@@ -247,31 +266,15 @@ def evaluate_contacts(
 
     fc, margin = closure.force_closure(points_h, -normals_h, obj.mu)
     bits |= flag("no_force_closure", ~fc | (margin < problem.min_closure_margin))
-    wrench, com = external_wrench(problem)
-    qp = forces.contact_forces(
-        points_h, -normals_h, obj.mu, wrench, com, config=problem.force_config
-    )
-    infeasible = (qp.status == forces.INFEASIBLE) | (qp.status == forces.DEGENERATE)
-    bits |= flag("qp_infeasible", infeasible)
-    bits |= flag("qp_not_converged", qp.status == forces.NOT_CONVERGED)
-
-    jac = jax.vmap(lambda f, qi: hand.finger_tip_jacobian(kin, f, qi))(fingers, q)
-    w = jax.vmap(hand.manipulability)(jac)
-    t = jnp.stack([qp.t1, jnp.sum(w), jnp.sum((q - q_mid) ** 2)])
-    finite = jnp.all(jnp.isfinite(t)) & jnp.all(jnp.isfinite(points_h))
-    bits |= flag("not_finite", ~finite)
-    t = jnp.where(jnp.isfinite(t), t, 0)
-    costs = cost_terms(problem, t)
-    feasible = bits == 0
-    fitness = jnp.where(feasible, problem.weights @ costs, jnp.inf)
+    zero = jnp.zeros((), points_h.dtype)
     return Evaluation(
-        fitness=fitness,
-        feasible=feasible,
+        fitness=jnp.full((), jnp.inf, points_h.dtype),
+        feasible=jnp.zeros((), bool),
         reasons=bits,
-        t1=t[0],
-        t2=t[1],
-        t3=t[2],
-        costs=costs,
+        t1=zero,
+        t2=zero,
+        t3=zero,
+        costs=jnp.zeros(3, points_h.dtype),
         contacts_object=contacts.points,
         normals_object=contacts.normals,
         contacts_hand=points_h,
@@ -279,14 +282,42 @@ def evaluate_contacts(
         q=q,
         q_full=q_full.reshape(-1),
         ik_residual=sol.residual,
-        manipulability=w,
-        forces=qp.forces,
+        manipulability=jnp.zeros(3, points_h.dtype),
+        forces=jnp.zeros((3, 3), points_h.dtype),
         force_closure=fc,
         closure_margin=margin,
-        qp_status=qp.status,
+        qp_status=jnp.zeros((), jnp.int32),
         min_clearance=jnp.minimum(jnp.minimum(obj_gap, finger_gap), palm_gap),
         reach=jnp.zeros((), jnp.int32),
     )
+
+
+def _finish_contacts(problem, fingers, screened: Evaluation) -> Evaluation:
+    """`evaluate_contacts` of a `_screen_contacts` result: the force QP, manipulability, T1,
+    T2, T3 and the fitness."""
+    points_h, normals_h, q = screened.contacts_hand, screened.normals_hand, screened.q
+    _, lo, hi = _finger_arrays(problem, fingers)
+    wrench, com = external_wrench(problem)
+    qp = forces.contact_forces(
+        points_h, -normals_h, problem.obj.mu, wrench, com, config=problem.force_config
+    )
+    bits = screened.reasons
+    infeasible = (qp.status == forces.INFEASIBLE) | (qp.status == forces.DEGENERATE)
+    bits |= _flag("qp_infeasible", infeasible)
+    bits |= _flag("qp_not_converged", qp.status == forces.NOT_CONVERGED)
+
+    jac = jax.vmap(lambda f, qi: hand.finger_tip_jacobian(problem.kin, f, qi))(fingers, q)
+    w = jax.vmap(hand.manipulability)(jac)
+    t = jnp.stack([qp.t1, jnp.sum(w), jnp.sum((q - 0.5 * (lo + hi)) ** 2)])
+    finite = jnp.all(jnp.isfinite(t)) & jnp.all(jnp.isfinite(points_h))
+    bits |= _flag("not_finite", ~finite)
+    t = jnp.where(jnp.isfinite(t), t, 0)
+    costs = cost_terms(problem, t)
+    feasible = bits == 0
+    return screened._replace(
+        fitness=jnp.where(feasible, problem.weights @ costs, jnp.inf), feasible=feasible,
+        reasons=bits, t1=t[0], t2=t[1], t3=t[2], costs=costs, manipulability=w,
+        forces=qp.forces, qp_status=qp.status)
 
 
 def reach(problem, fingers, contacts: chrom.Contacts, q: jnp.ndarray) -> jnp.ndarray:
@@ -297,8 +328,8 @@ def reach(problem, fingers, contacts: chrom.Contacts, q: jnp.ndarray) -> jnp.nda
     the joints `limit_margin` inside their limits. Counts the poses before the first failure.
     Shape () int32.
     """
-    kin, dtype = problem.kin, problem.q_rest.dtype
-    radius, lo, hi = (jnp.asarray(a, dtype)[fingers] for a in (kin.tip_radius, kin.q_lo, kin.q_hi))
+    kin = problem.kin
+    radius, lo, hi = _finger_arrays(problem, fingers)
     solve = jax.vmap(lambda f, t, q0: ik.finger_ik(kin, f, t, q0, restarts=0,
                                                    iterations=problem.ik_iterations,
                                                    tol=problem.ik_tol))
@@ -331,25 +362,43 @@ def decode(problem, chromosome: jnp.ndarray) -> chrom.Contacts:
 def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     """Decode one chromosome (Shape (7,)) and evaluate it with the problem's fingers.
 
-    Jitted so that its trace is made once per problem structure and reused by every program
-    that vmaps it (the GA's fitness, the verification, `evaluate_batch`); XLA inlines it.
+    `finish_one(problem, screen_one(problem, chromosome))`. Jitted so that its trace is made
+    once per problem structure and reused by every program that vmaps it (the verification,
+    `evaluate_batch`); XLA inlines it.
     """
+    return finish_one(problem, screen_one(problem, chromosome))
+
+
+@jax.jit
+def screen_one(problem, chromosome: jnp.ndarray) -> Evaluation:
+    """The checks of `evaluate_one` before the force QP (decoding, rays, IK, joint limits,
+    collisions, forbidden regions, force closure): an `Evaluation` whose reasons are theirs,
+    its fitness inf. A grasp with a reason here is infeasible whatever `finish_one` finds."""
     finite = jnp.all(jnp.isfinite(chromosome))
     safe = jnp.where(finite, chromosome, 0.5 * (problem.gene_lo + problem.gene_hi))
     in_bounds = jnp.all((safe >= problem.gene_lo) & (safe <= problem.gene_hi))
-    contacts = decode(problem, safe)
-    ev = evaluate_contacts(problem, problem.fingers, contacts)
+    ev = _screen_contacts(problem, problem.fingers, decode(problem, safe), None)
     inside = chrom.centre_inside(problem.obj.shape, safe) & in_bounds
     extra = jnp.where(finite, 0, REASON_BIT["not_finite"]) | jnp.where(
         inside, 0, REASON_BIT["centre_outside"]
     )
+    return ev._replace(reasons=ev.reasons | extra.astype(jnp.int32))
+
+
+@jax.jit
+def finish_one(problem, screened: Evaluation) -> Evaluation:
+    """`evaluate_one` of a `screen_one` result: the force QP, T1, T2, T3, the gait's holds, the
+    lookahead's reach and the fitness."""
+    ev = _finish_contacts(problem, problem.fingers, screened)
+    bits = ev.reasons
     if problem.check_holds:
-        extra |= jnp.where(_holds_fail(problem, contacts), REASON_BIT["gait_hold"], 0)
-    bits = ev.reasons | extra.astype(jnp.int32)
+        fails = _holds_fail(problem, ev.contacts_object, ev.normals_object)
+        bits |= jnp.where(fails, REASON_BIT["gait_hold"], 0).astype(jnp.int32)
     feasible = bits == 0
     score = ev.fitness
     horizon = problem.ahead_pos.shape[0]
     if horizon:
+        contacts = chrom.Contacts(ev.contacts_object, ev.normals_object, jnp.ones(3, bool))
         steps = reach(problem, problem.fingers, contacts, ev.q)
         score = score + problem.reach_weight * (1 - steps / horizon)
         ev = ev._replace(reach=steps)

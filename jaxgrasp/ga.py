@@ -80,7 +80,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import backend
+from jaxgrasp import backend, sharding
 from jaxgrasp.errors import ParameterError
 
 FitnessFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
@@ -694,6 +694,7 @@ def evolve_many(
     *,
     params_axis: int | None = 0,
     chunks: int | None = None,
+    rows_fitness_fn: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]] | None = None,
 ) -> GAResult:
     """``R`` independent runs in one computation: run ``r`` follows
     ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone.
@@ -723,6 +724,10 @@ def evolve_many(
       config: the GA's parameters.
       params_axis: 0 (per-run params) or None (shared).
       chunks: calls a round of all rows is split into (>= 1); None: `default_chunks`.
+      rows_fitness_fn: ``(params_rows, x (K, D)) -> (fitness (K,), feasible (K,))``, row k
+        by its own params (``params_rows``: a leading (K,) axis), for calls that mix the rows
+        of several runs (``chunks > 1`` with per-run params); None: ``fitness_fn`` once a
+        row.
 
     Returns a ``GAResult`` whose fields have a leading (R,) axis.
     """
@@ -732,6 +737,7 @@ def evolve_many(
     if not isinstance(chunks, int | np.integer) or chunks < 1:
         raise ParameterError(f"chunks must be an int >= 1, got {chunks!r}")
     chunks = min(int(chunks), max(n_runs * config.n_children, 1))
+    rows_fitness_fn = rows_fitness_fn or _one_row_each(fitness_fn)
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
     lo_axis, hi_axis = bound_axis(lo), bound_axis(hi)
     states = jax.vmap(init, in_axes=(0, lo_axis, hi_axis, None, None))(
@@ -745,8 +751,8 @@ def evolve_many(
         candidates, proposals = jax.vmap(propose, in_axes=(0, params_axis, lo_axis, hi_axis))(
             states, params, lo, hi)
         going = ~states.done
-        scores = _evaluate_needed(fitness_fn, params, params_axis, candidates,
-                                  proposals["needed"] & going[:, None], chunks)
+        scores = _evaluate_needed(fitness_fn, rows_fitness_fn, params, params_axis,
+                                  candidates, proposals["needed"] & going[:, None], chunks)
         after = jax.vmap(partial(_accept, config=config))(states, proposals, *scores)
         freeze = lambda old, new: jnp.where(
             going.reshape(going.shape + (1,) * (new.ndim - 1)), new, old)
@@ -773,39 +779,38 @@ def default_chunks(rows: int) -> int:
     return max(1, min(MAX_CALLS, rows // least))
 
 
-def _evaluate_needed(fitness_fn, params, params_axis, candidates, needed, chunks):
+def _evaluate_needed(fitness_fn, rows_fitness_fn, params, params_axis, candidates, needed,
+                     chunks):
     """`_evaluate` of the rows whose fitness counts (``needed`` (R, M): the going runs' rows
     but a mutation round's unpicked mutants and padding), each by its run's ``params``, in
-    calls of ``ceil(R M / chunks)`` rows, as many as the counted rows fill; the other rows get
-    fitness ``inf``, infeasible. Returns (fitness (R, M), feasible (R, M))."""
+    calls of ``ceil(R M / chunks)`` rows, as many as the counted rows fill
+    (`sharding.masked`); the other rows get fitness ``inf``, infeasible. Returns
+    (fitness (R, M), feasible (R, M))."""
     n_runs, rows = candidates.shape[:2]
-    evaluate = jax.vmap(lambda p, x: _evaluate(partial(fitness_fn, p), x),
-                        in_axes=(params_axis, 0))
     if chunks == 1:
-        return evaluate(params, candidates)
+        return jax.vmap(lambda p, x: _evaluate(partial(fitness_fn, p), x),
+                        in_axes=(params_axis, 0))(params, candidates)
     total = n_runs * rows
-    size = -(-total // chunks)
-    flat = needed.reshape(total)
-    order = jnp.argsort(~flat, stable=True)  # the counted rows first
-    order = jnp.concatenate([order, jnp.full(size * chunks - total, total, order.dtype)])
-    n_calls = (jnp.sum(flat, dtype=jnp.int32) + size - 1) // size
-    x = candidates.reshape((total,) + candidates.shape[2:])
 
-    def call(i, scores):
-        index = jax.lax.dynamic_slice_in_dim(order, i * size, size)  # total: padding
-        valid = jnp.minimum(index, total - 1)
+    def call(batch):
+        x, run = batch
         if params_axis is None:
-            fitness, feasible = _evaluate(partial(fitness_fn, params), x[valid])
-        else:
-            row_params = jax.tree.map(lambda a: a[valid // rows], params)
-            fitness, feasible = evaluate(row_params, x[valid][:, None])
-            fitness, feasible = fitness[:, 0], feasible[:, 0]
-        return (scores[0].at[index].set(fitness, mode="drop"),
-                scores[1].at[index].set(feasible, mode="drop"))
+            return _evaluate(partial(fitness_fn, params), x)
+        return _evaluate(partial(rows_fitness_fn, jax.tree.map(lambda a: a[run], params)), x)
 
-    empty = (jnp.full((total,), jnp.inf, candidates.dtype), jnp.zeros((total,), bool))
-    fitness, feasible = jax.lax.fori_loop(0, n_calls, call, empty)
+    fill = (jnp.full((total,), jnp.inf, candidates.dtype), jnp.zeros((total,), bool))
+    batch = (candidates.reshape((total,) + candidates.shape[2:]), jnp.arange(total) // rows)
+    fitness, feasible = sharding.masked(call, batch, needed.reshape(total),
+                                        call_size=-(-total // chunks), fill=fill)
     return fitness.reshape(n_runs, rows), feasible.reshape(n_runs, rows)
+
+
+def _one_row_each(fitness_fn):
+    """``rows_fitness_fn`` of a ``fitness_fn``: each row by its own params, one call a row."""
+    def rows_fitness(params, x):
+        fitness, feasible = jax.vmap(lambda p, row: fitness_fn(p, row[None]))(params, x)
+        return fitness[:, 0], feasible[:, 0]
+    return rows_fitness
 
 
 def run_keys(key: jax.Array, n_runs: int) -> jax.Array:

@@ -10,6 +10,9 @@ the leading axis ``N``. Row ``i`` of the output must depend on row ``i`` of the 
   ``jax.shard_map``: every device runs ``fn`` on its ``N / D`` rows, ``params`` replicated.
 * ``chunked`` runs ``fn`` on chunks of ``chunk_size`` rows one after the other
   (``lax.map``), so only one chunk's intermediates live at a time.
+* ``masked`` runs ``fn`` only on the rows a mask selects, ``call_size`` at a time, in as
+  many calls as they fill: the rows left out cost nothing (the GA's counted rows, the
+  grasps that pass the evaluator's cheap checks).
 
 Both pad the batch (repeating its last row, a valid input) to a whole number of shards /
 chunks and drop the padding from the output; both trace under ``jax.jit`` (call them inside
@@ -90,6 +93,29 @@ def chunked(fn: BatchedFn, batch: Any, *params: Any, chunk_size: int) -> Any:
     out = jax.lax.map(lambda chunk: fn(chunk, *params), split)
     merged = jax.tree.map(lambda x: x.reshape((n_chunks * chunk_size,) + x.shape[2:]), out)
     return _unpad(merged, n)
+
+
+def masked(fn: BatchedFn, batch: Any, mask: jax.Array, *params: Any, call_size: int,
+           fill: Any) -> Any:
+    """``fn(batch, *params)`` on the rows where ``mask`` (N,) holds, ``call_size`` rows a call
+    in as many calls as they fill (a ``fori_loop`` of dynamic trip count); the other rows of
+    the output are those of ``fill`` (a pytree shaped as the output, leading axis N)."""
+    if call_size < 1:
+        raise ParameterError(f"call_size must be >= 1, got {call_size}")
+    mask = jnp.asarray(mask, bool)
+    n = mask.shape[0]
+    order = jnp.argsort(~mask, stable=True)  # the selected rows first
+    order = jnp.concatenate([order, jnp.full(-(-n // call_size) * call_size - n, n, order.dtype)])
+    n_calls = (jnp.sum(mask, dtype=jnp.int32) + call_size - 1) // call_size
+
+    def call(i, out):
+        index = jax.lax.dynamic_slice_in_dim(order, i * call_size, call_size)  # n: padding
+        rows = jnp.minimum(index, n - 1)
+        result = fn(jax.tree.map(lambda x: jnp.asarray(x)[rows], batch), *params)
+        written = jnp.where(mask[rows], index, n)  # the selected rows only
+        return jax.tree.map(lambda o, r: o.at[written].set(r, mode="drop"), out, result)
+
+    return jax.lax.fori_loop(0, n_calls, call, fill)
 
 
 def sharded_map(

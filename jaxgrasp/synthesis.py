@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import backend, fitness, ga, sharding
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import fitness, ga
 
 
 class Synthesis(NamedTuple):
@@ -36,9 +36,38 @@ class Synthesis(NamedTuple):
     feasible_found: jnp.ndarray
 
 
-def population_fitness(problem, x: jnp.ndarray):
-    """(fitness, feasible) of a batch of chromosomes, for the GA. Shape: (M,), (M,)."""
-    ev = jax.vmap(fitness.evaluate_one, in_axes=(None, 0))(problem, x)
+#: On a CPU the GA's fitness finishes the grasps of a batch of M rows that pass the cheap
+#: checks in calls of max(FINISH_ROWS, ceil(M / FINISH_CALLS)) rows; a batch of at most
+#: FINISH_ROWS rows (one run's round) is finished whole: its calls would cost more than they
+#: save (a converged synthesis 1.3x slower in calls of 6 rows).
+FINISH_CALLS = 4
+FINISH_ROWS = 32
+
+
+def population_fitness(problem, x: jnp.ndarray, problem_axis: int | None = None):
+    """(fitness, feasible) of chromosomes x (M, 7) for the GA, as `fitness.evaluate_one` gives
+    them. Shape: (M,), (M,).
+
+    `problem_axis=0`: row i by its own problem (every leaf with a leading (M,) axis). On a CPU
+    every row is screened (`fitness.screen_one`: decoding, IK, limits, collisions, closure)
+    and only the rows that pass it are finished (`fitness.finish_one`: the force QP, the gait
+    holds, the lookahead's reach), in calls of `FINISH_ROWS` rows or more, as many as they
+    fill: most of the GA's draws fail the screening, and the finishing is half of a planner's
+    row. A GPU finishes every row (the batch's rows run side by side there; not measured
+    otherwise).
+    """
+    screen = jax.vmap(fitness.screen_one, in_axes=(problem_axis, 0))
+    finish = jax.vmap(fitness.finish_one, in_axes=(problem_axis, 0))
+    screened = screen(problem, x)
+    call_size = max(FINISH_ROWS, -(-x.shape[0] // FINISH_CALLS))
+    if backend.on_gpu() or call_size >= x.shape[0]:
+        ev = finish(problem, screened)
+    elif problem_axis is None:
+        ev = sharding.masked(partial(finish, problem), screened, screened.reasons == 0,
+                             call_size=call_size, fill=screened)
+    else:
+        ev = sharding.masked(lambda rows: finish(*rows), (problem, screened),
+                             screened.reasons == 0, call_size=call_size, fill=screened)
     return ev.fitness, ev.feasible
 
 
@@ -130,7 +159,8 @@ def synthesize(problem, key: jax.Array, config: ga.GAConfig | None = None) -> Sy
 def _run_many(problem, keys, config, batched_problem, chunks):
     return ga.evolve_many(keys, population_fitness, problem, _sample, problem.gene_lo,
                           problem.gene_hi, _periodic(), config,
-                          params_axis=0 if batched_problem else None, chunks=chunks)
+                          params_axis=0 if batched_problem else None, chunks=chunks,
+                          rows_fitness_fn=partial(population_fitness, problem_axis=0))
 
 
 _evaluate_all_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))

@@ -135,6 +135,40 @@ def test_why_infeasible_gives_the_shares_of_fresh_draws(cylinder_problem):
     assert len(shares) <= 3 and shares.get("ik_failed", 0) >= 200 / 3 - 0.5, message
 
 
+def test_the_ga_fitness_finishes_the_screened_rows_as_the_full_evaluation_does(
+        cylinder_problem):
+    """`synthesis.population_fitness` screens every row and finishes only those that pass
+    (on a CPU): the same verdicts and fitness as `evaluate_one`, for a shared problem (512
+    draws) and for rows with their own problems (weights, μ and the lookahead's poses vary)."""
+    import dataclasses
+    from functools import partial
+
+    p = cylinder_problem
+    x = chrom.sample(jax.random.key(3), p.obj.shape, 512, p.gene_lo, p.gene_hi,
+                     p.nominal_angles, p.angle_spread)  # as the GA draws: some feasible
+    ev = evaluate(p, x)
+    fit, ok = (np.asarray(a) for a in jax.jit(synthesis.population_fitness)(p, x))
+    assert 0 < np.asarray(ev.feasible).sum() < x.shape[0] // 2  # most rows are screened out
+    np.testing.assert_array_equal(ok, ev.feasible)
+    np.testing.assert_allclose(fit[ok], np.asarray(ev.fitness)[ok], rtol=1e-5)
+    assert np.isinf(fit[~ok]).all()
+    task = gaiting.rotation_task([0, 0, 1], np.radians(16), np.asarray(p.obj.pos), np.radians(2))
+    _, poss, quats = gaiting.task_poses(task, p.obj.pos, p.obj.quat)
+    ahead = gaiting.with_ahead(p, gaiting.PlannerConfig(), (poss, quats))
+    n = 48
+    obj = ahead.obj
+    variants = [ahead.replace(weights=ahead.weights * (1 + 0.1 * (i % 3)),
+                              obj=dataclasses.replace(obj, mu=obj.mu * (1 - i % 4 / 20)))
+                for i in range(n)]
+    rows = synthesis.stack_problems(variants)
+    fit, ok = jax.jit(partial(synthesis.population_fitness, problem_axis=0))(rows, x[:n])
+    full = synthesis.evaluate_runs(rows, x[:n, None])
+    np.testing.assert_array_equal(ok, full.feasible[:, 0])
+    assert 0 < np.asarray(ok).sum() < n
+    np.testing.assert_allclose(np.asarray(fit)[np.asarray(ok)],
+                               np.asarray(full.fitness)[:, 0][np.asarray(ok)], rtol=1e-5)
+
+
 def test_batch_isolation(cylinder_problem, population):
     """A NaN or infeasible neighbour does not change an element's result."""
     x, ev = population

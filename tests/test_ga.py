@@ -239,26 +239,31 @@ def row_sums(params, x):
     return jnp.sum(x, axis=-1) + params["radius"], jnp.ones(x.shape[0], bool)
 
 
-def test_only_counted_rows_are_evaluated_in_calls_they_fill():
-    """8 runs of 6 rows in calls of 12 rows: the counted rows are evaluated by their own
-    run's params, in as many calls as they fill (8 counted: one call; 20: two); the rows left
-    out of every call get inf, infeasible."""
+def test_only_counted_rows_are_evaluated():
+    """8 runs of 6 rows in calls of 12 rows (8 counted rows: one call; 18: two; none): each
+    counted row by its own run's params (the rows-fitness of several runs' rows, and the
+    default one, a call a row); the other rows get inf, infeasible."""
     params = make_params(jax.random.key(20), 8)
     candidates = jax.vmap(partial(box_sampler, None, m=6))(jax.random.split(jax.random.key(21), 8))
-    evaluate = jax.jit(partial(ga._evaluate_needed, row_sums, params_axis=0, chunks=4))
     one_call = np.zeros((8, 6), bool)
-    one_call[5], one_call[2, [0, 3]] = True, True  # 8 rows
+    one_call[5], one_call[2, [0, 3]] = True, True
     two_calls = np.zeros((8, 6), bool)
-    two_calls[[1, 2, 6]] = True  # 18 rows
-    for needed, n_calls in ((one_call, 1), (two_calls, 2), (np.zeros((8, 6), bool), 0)):
-        fitness, feasible = evaluate(params, candidates=candidates, needed=needed)
-        evaluated = np.isfinite(np.asarray(fitness))
-        assert evaluated.sum() == 12 * n_calls and (np.asarray(feasible) == evaluated).all()
-        assert evaluated[needed].all()
-        for run in range(8):
-            alone, _ = ga._evaluate(partial(row_sums, take(params, run)), candidates[run])
-            np.testing.assert_array_equal(np.asarray(fitness[run])[evaluated[run]],
-                                          np.asarray(alone)[evaluated[run]])
+    two_calls[[1, 2, 6]] = True
+
+    def rows_sums(row_params, x):  # rows of several runs, each with its own params
+        return jnp.sum(x, axis=-1) + row_params["radius"], jnp.ones(x.shape[0], bool)
+
+    for rows_fitness in (rows_sums, ga._one_row_each(row_sums)):
+        evaluate = jax.jit(partial(ga._evaluate_needed, row_sums, rows_fitness, params_axis=0,
+                                   chunks=4))
+        for needed in (one_call, two_calls, np.zeros((8, 6), bool)):
+            fitness, feasible = evaluate(params, candidates=candidates, needed=needed)
+            np.testing.assert_array_equal(np.isfinite(np.asarray(fitness)), needed)
+            np.testing.assert_array_equal(feasible, needed)
+            for run in range(8):
+                alone, _ = ga._evaluate(partial(row_sums, take(params, run)), candidates[run])
+                np.testing.assert_allclose(np.asarray(fitness[run])[needed[run]],
+                                           np.asarray(alone)[needed[run]], rtol=1e-6)
     with pytest.raises(ParameterError, match="chunks"):
         ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
                        LO, HI, PERIODIC, SHORT, chunks=0)

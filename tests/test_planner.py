@@ -149,8 +149,8 @@ def test_kept_roles_and_gait_holds(cylinder_problem):
                          holds_active=jnp.array([True, False]))
     spread = holds.replace(holds=jnp.asarray([[6, 4, 5], [0, 0, 0]], jnp.int32))
     bunched = holds.replace(holds=jnp.asarray([[6, 6, 3], [0, 0, 0]], jnp.int32))
-    assert not bool(jax.jit(fitness._holds_fail)(spread, fixed))  # 120 deg apart: holds
-    assert bool(jax.jit(fitness._holds_fail)(bunched, fixed))  # two contacts: cannot
+    assert not bool(jax.jit(fitness._holds_fail)(spread, fixed.points, fixed.normals))  # 120°
+    assert bool(jax.jit(fitness._holds_fail)(bunched, fixed.points, fixed.normals))  # 2 contacts
     ok, _, f = fitness.holding(p, jnp.asarray(r * normals, dtype), jnp.asarray(normals, dtype))
     assert bool(ok) and np.allclose(np.linalg.norm(np.asarray(f), axis=1), 0.207, rtol=0.05)
 

@@ -85,6 +85,25 @@ def test_chunked_equals_unchunked(chunk_size):
     assert np.array_equal(out["draw"], plain["draw"])
 
 
+@pytest.mark.parametrize("call_size", [1, 3, 11, 40])
+def test_masked_computes_the_selected_rows_and_fills_the_others(call_size):
+    batch, params = _inputs(11)
+    mask = np.array([1, 0, 0, 1, 1, 0, 1, 0, 0, 0, 1], bool)
+    plain = _plain(batch, params)
+    fill = jax.tree.map(jnp.zeros_like, plain)
+    out = jax.jit(lambda b, p, m: sharding.masked(_kernel, b, m, p, call_size=call_size,
+                                                  fill=fill))(batch, params, mask)
+    chosen = jax.tree.map(lambda a: a[mask], out), jax.tree.map(lambda a: a[mask], plain)
+    assert _ulps(*chosen) <= ROW_ULPS
+    for leaf in jax.tree.leaves(out):
+        assert not np.asarray(leaf)[~mask].any()
+    none = sharding.masked(_kernel, batch, np.zeros(11, bool), params, call_size=call_size,
+                           fill=fill)
+    assert all(not np.asarray(leaf).any() for leaf in jax.tree.leaves(none))
+    with pytest.raises(ParameterError, match="call_size"):
+        sharding.masked(_kernel, batch, mask, params, call_size=0, fill=fill)
+
+
 def test_chunked_keeps_float64():
     with jax.enable_x64(True):
         batch, params = _inputs(6, np.float64)
