@@ -55,11 +55,11 @@ are rare) or the generation's mutation round (padded with copies of the populati
 compiled program thus holds ``fitness_fn`` once, which bounds its compile time; and in
 ``evolve_many`` every run goes on at its own pace (a run drawing its initial population or a
 third crossover round does not hold the others at a generation's end): the loop runs until
-the slowest run stops, finished runs frozen (their state no longer changes, and their rows
-are not evaluated where a whole group of runs is finished), so a batched run follows the
-same trajectory as the run alone (its floats may differ by rounding where batching changes
-how XLA computes ``fitness_fn``). ``evaluations`` counts every row
-passed to ``fitness_fn``, ``retries`` every round drawn beyond the first (initial population
+the slowest run stops, finished runs frozen (their state no longer changes, and with
+``chunks > 1`` their rows, like a mutation round's unpicked mutants, are not evaluated), so a
+batched run follows the same trajectory as the run alone (its floats may differ by rounding
+where batching changes how XLA computes ``fitness_fn``). ``evaluations`` counts every row
+of a run's rounds, ``retries`` every round drawn beyond the first (initial population
 and each generation's crossover).
 
 Randomness: the run's key is split once into an initial key (round ``r`` of the initial
