@@ -110,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-retreats", type=int,
                    help="when no regrasp is found at a limit, go back along the track and try "
                         "again up to this many times (default: PlannerConfig's, 6)")
+    p.add_argument("--attempts", type=int,
+                   help="plans made from the start, each with another key, while they stop "
+                        "short (default: PlannerConfig's, 2)")
     p.add_argument("--out", default="out", help="output folder (plan.json, plan.png, plan.gif)")
     p.add_argument("--no-figures", action="store_true", help="write plan.json only")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -173,8 +173,9 @@ def planner_config(args):
     from jaxgrasp import gaiting
 
     config = gaiting.PlannerConfig(lookahead=args.lookahead)
-    if args.max_retreats is not None:
-        config = dataclasses.replace(config, max_retreats=args.max_retreats)
+    for name in ("max_retreats", "attempts"):
+        if getattr(args, name) is not None:
+            config = dataclasses.replace(config, **{name: getattr(args, name)})
     return config
 
 

@@ -91,6 +91,12 @@ class PlannerConfig:
       tracked steps (never past the last regrasp) and try there, up to `max_retreats` times:
       a finger at its limit may leave no room for the one that replaces it. When none works
       the plan ends at the furthest tracked pose.
+    attempts: plans made from the start of the task, each with another key
+      (`fold_in(key, a)` for attempt a >= 1), while they stop short: the first that completes
+      is kept, else the one that went furthest. A plan is random (the GA's draws): a grasp
+      chosen at one regrasp may lead to a limit with no feasible regrasp, where another key's
+      does not (the Allegro's 90° of the Ø 30 mm cylinder: seed 0 stops at 74°, seed 1
+      completes).
     min_closure_margin: the least force-closure margin of every holding grasp (tracked,
       synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
       of force closure hold in theory only.
@@ -115,6 +121,7 @@ class PlannerConfig:
     min_closure_margin: float = 0.01
     retreat_steps: int = 4
     max_retreats: int = 6
+    attempts: int = 2
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=100,
@@ -124,7 +131,7 @@ class PlannerConfig:
     def __post_init__(self):
         at_least = {"regrasp_runs": 1, "candidates": 1, "path_samples": 1, "reach_stride": 1,
                     "max_regrasps": 0, "max_in_place": 0, "retreat_steps": 1,
-                    "max_retreats": 0, "window": 1}
+                    "max_retreats": 0, "attempts": 1, "window": 1}
         for name, least in at_least.items():
             value = getattr(self, name)
             if not (isinstance(value, numbers.Integral) and value >= least):
@@ -575,7 +582,7 @@ def plan(hand, problem, task: Task, key: jax.Array, config: PlannerConfig | None
     Tracking runs in windows of `config.window` steps so one compiled scan serves any task.
     """
     config = config or PlannerConfig()
-    return _drive([_plan(hand, problem, task, key, config, initial)], config)[0]
+    return _attempts(hand, [problem], [task], [key], config, [initial])[0]
 
 
 def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
@@ -603,8 +610,33 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     if not len(problems) == len(tasks) == len(keys) == len(initial):
         raise ParameterError(f"plan_many: {len(problems)} problems, {len(tasks)} tasks, "
                              f"{len(keys)} keys and {len(initial)} initial grasps: one each")
-    return _drive([_plan(hand, p, t, k, config, i)
-                   for p, t, k, i in zip(problems, tasks, keys, initial, strict=True)], config)
+    return _attempts(hand, problems, tasks, keys, config, initial)
+
+
+def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
+    """The plans of `_plan` (driven together), those that stop short planned again with the
+    next key, up to `config.attempts` in all (`PlannerConfig.attempts`)."""
+    best, spent, made = [None] * len(problems), [0.0] * len(problems), [0] * len(problems)
+    todo = range(len(problems))
+    for attempt in range(config.attempts):
+        if attempt:
+            for i in todo:
+                _log.info("plan %d stopped at %s: planning again from the start (attempt %d)",
+                          i, format_amplitude(best[i].summary.amplitude_reached, tasks[i].unit),
+                          attempt + 1)
+        run_key = lambda k: k if attempt == 0 else jax.random.fold_in(k, attempt)  # noqa: B023
+        plans = _drive([_plan(hand, problems[i], tasks[i], run_key(keys[i]), config, initial[i])
+                        for i in todo], config)
+        for i, p in zip(todo, plans, strict=True):
+            spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
+            if best[i] is None or p.summary.amplitude_reached > best[i].summary.amplitude_reached:
+                best[i] = p
+        todo = [i for i in todo if not best[i].summary.completed]
+        if not todo:
+            break
+    return [dataclasses.replace(p, summary=dataclasses.replace(p.summary, planning_time_s=s,
+                                                               attempts=a))
+            for p, s, a in zip(best, spent, made, strict=True)]
 
 
 def _drive(steps: list, config) -> list:

@@ -386,6 +386,8 @@ class Summary(_Record):
 
     regrasps: grasps synthesised after a limit. gaiting_steps: steps that are not tracking.
     completed: the requested amplitude was reached. failure: why not, else None.
+    attempts: the plans made from the start (`PlannerConfig.attempts`), this one the first
+    that completed or the furthest; `planning_time_s` is theirs in all.
     """
 
     amplitude_requested: float
@@ -396,6 +398,7 @@ class Summary(_Record):
     planning_time_s: float
     completed: bool
     failure: str | None = None
+    attempts: int = 1
 
     def __post_init__(self):
         set_ = lambda name, value: object.__setattr__(self, name, value)
@@ -407,6 +410,7 @@ class Summary(_Record):
         set_("planning_time_s", _real(self.planning_time_s, "planning_time_s"))
         set_("completed", bool(self.completed))
         set_("failure", None if self.failure is None else str(self.failure))
+        set_("attempts", _count(self.attempts, "attempts"))
 
     def to_json(self) -> dict:
         return {
@@ -418,6 +422,7 @@ class Summary(_Record):
             "planning_time_s": _number(self.planning_time_s),
             "completed": self.completed,
             "failure": self.failure,
+            "attempts": self.attempts,
         }
 
     @classmethod
@@ -432,6 +437,7 @@ class Summary(_Record):
             planning_time_s=_float(d.get("planning_time_s")),  # NaN: untimed (timed=False)
             completed=d.get("completed", False),
             failure=d.get("failure"),
+            attempts=d.get("attempts", 1),
         )
 
 
@@ -560,7 +566,8 @@ class Plan(_Record):
             f"  amplitude requested {fmt(s.amplitude_requested)}, reached "
             f"{fmt(s.amplitude_reached)}",
             f"  regrasps {s.regrasps}, gaiting steps {s.gaiting_steps}, "
-            f"planning time {s.planning_time_s:.2f} s",
+            f"planning time {s.planning_time_s:.2f} s"
+            + (f" ({s.attempts} attempts from the start)" if s.attempts > 1 else ""),
             f"  limits ({len(s.limits)}):",
         ]
         for lim in s.limits:

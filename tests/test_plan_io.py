@@ -183,7 +183,7 @@ def test_bad_input_raises_a_one_line_parameter_error(make):
     assert isinstance(e.value, JaxgraspError) and "\n" not in str(e.value)
 
 
-@pytest.mark.parametrize("field, value", [("max_retreats", -1), ("window", 0),
+@pytest.mark.parametrize("field, value", [("max_retreats", -1), ("window", 0), ("attempts", 0),
                                           ("regrasp_runs", 1.5), ("lift_height", math.nan),
                                           ("reach_weight", -1.0)])
 def test_planner_config_rejects_out_of_range_values(field, value):
@@ -195,8 +195,9 @@ def test_planner_config_rejects_out_of_range_values(field, value):
 def test_plan_command_max_retreats_reaches_the_planner_and_is_checked_first(capsys):
     parse = lambda *argv: cli.build_parser().parse_args(["plan", *argv])
     assert commands.planner_config(parse()).max_retreats == PlannerConfig().max_retreats
-    config = commands.planner_config(parse("--max-retreats", "2", "--no-lookahead"))
-    assert config.max_retreats == 2 and not config.lookahead
+    config = commands.planner_config(parse("--max-retreats", "2", "--no-lookahead",
+                                           "--attempts", "3"))
+    assert config.max_retreats == 2 and not config.lookahead and config.attempts == 3
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:  # rejected before any hand is loaded: a missing hand file is never opened
         assert cli.main(["plan", "--hand", "/nonexistent.xml", "--max-retreats", "-1"]) == 2

@@ -63,6 +63,32 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, s
     assert np.degrees(s.amplitude_reached) == pytest.approx(angles[0], abs=1e-3)
 
 
+def test_a_plan_that_stops_short_is_planned_again_with_another_key(
+        lms, cylinder_problem, small_planner, monkeypatch):
+    """`PlannerConfig.attempts`: with every regrasp failing, each of 3 attempts plans from the
+    start on its own key (`fold_in(key, a)`), the furthest is kept and the summary counts
+    them, the time summed; a plan that completes is made once."""
+    keys = []
+
+    def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
+        keys.append(np.asarray(jax.random.key_data(key)))
+        return "none (test)"
+        yield
+
+    monkeypatch.setattr(gaiting, "_regrasp", no_regrasp)
+    config = dataclasses.replace(small_planner, attempts=3, max_retreats=0)
+    plan = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 120),
+                        jax.random.key(0), config)
+    s = plan.summary
+    assert s.attempts == 3 and not s.completed and "none (test)" in s.failure
+    assert len(keys) == 3 and len({k.tobytes() for k in keys}) == 3  # one regrasp try each
+    assert Plan.from_json(plan.to_json()).summary.attempts == 3
+    assert "3 attempts" in plan.summary_table()
+    short = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 10),
+                         jax.random.key(0), config)
+    assert short.summary.completed and short.summary.attempts == 1
+
+
 def test_plan_progresses(rotation_plan):
     """The plan tracks to a limit, regrasps once with a gait, and tracks on."""
     s = rotation_plan.summary
