@@ -211,7 +211,8 @@ class GAState:
     generation: jax.Array
     """Generations done (int32)."""
     evaluations: jax.Array
-    """Rows passed to ``fitness_fn`` so far (int32)."""
+    """Rows of the run's rounds so far (int32; with ``evolve_many``'s ``chunks > 1`` some are
+    not evaluated: see there)."""
     retries: jax.Array
     """Rounds drawn beyond the first, initial population and crossover (int32)."""
     history: jax.Array
@@ -279,7 +280,7 @@ class GAResult:
     generations: jax.Array
     """Generations run (int32)."""
     evaluations: jax.Array
-    """Rows passed to ``fitness_fn`` (int32)."""
+    """Rows of the run's rounds (int32)."""
     retries: jax.Array
     """Extra batched rounds drawn for feasibility (int32)."""
     population: jax.Array
@@ -715,7 +716,10 @@ def evolve_many(
 
     Args:
       keys: one key per run (see ``run_keys``). Shape: (R,) typed keys or (R, 2) raw keys.
-      fitness_fn: ``(params_r, x (M, D)) -> (fitness (M,), feasible (M,))``.
+      fitness_fn: ``(params_r, x (M, D)) -> (fitness (M,), feasible (M,))``, each row's
+        result depending on that row alone: with ``chunks > 1`` a call holds the counted rows
+        of several runs (shared params), or one row (per-run params, without
+        ``rows_fitness_fn``).
       params: a pytree whose leaves have a leading (R,) axis (weights, mu, poses, sizes, ...),
         or one shared by every run with ``params_axis=None``.
       sample_fn: ``(params_r, key, M) -> (M, D)``.

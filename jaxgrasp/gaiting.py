@@ -618,6 +618,7 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
     next key, up to `config.attempts` in all (`PlannerConfig.attempts`)."""
     best, spent, made = [None] * len(problems), [0.0] * len(problems), [0] * len(problems)
     todo = range(len(problems))
+    rank = lambda plan: (plan.summary.completed, plan.summary.amplitude_reached)  # noqa: E731
     for attempt in range(config.attempts):
         if attempt:
             for i in todo:
@@ -629,7 +630,7 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
                         for i in todo], config)
         for i, p in zip(todo, plans, strict=True):
             spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
-            if best[i] is None or p.summary.amplitude_reached > best[i].summary.amplitude_reached:
+            if best[i] is None or rank(p) > rank(best[i]):
                 best[i] = p
         todo = [i for i in todo if not best[i].summary.completed]
         if not todo:

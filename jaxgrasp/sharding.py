@@ -14,8 +14,9 @@ the leading axis ``N``. Row ``i`` of the output must depend on row ``i`` of the 
   many calls as they fill: the rows left out cost nothing (the GA's counted rows, the
   grasps that pass the evaluator's cheap checks).
 
-Both pad the batch (repeating its last row, a valid input) to a whole number of shards /
-chunks and drop the padding from the output; both trace under ``jax.jit`` (call them inside
+The first two pad the batch (repeating its last row, a valid input) to a whole number of
+shards / chunks and drop the padding from the output; ``masked`` pads only its order of
+rows. All trace under ``jax.jit`` (call them inside
 a jitted function, or eagerly: each eager call retraces). On a multi-process run (see
 ``examples/multihost.py``) ``put_batch`` / ``put_replicated`` build the global arrays from
 data that every process holds and ``gather`` brings the result back to every process.
@@ -99,11 +100,15 @@ def masked(fn: BatchedFn, batch: Any, mask: jax.Array, *params: Any, call_size: 
            fill: Any) -> Any:
     """``fn(batch, *params)`` on the rows where ``mask`` (N,) holds, ``call_size`` rows a call
     in as many calls as they fill (a ``fori_loop`` of dynamic trip count); the other rows of
-    the output are those of ``fill`` (a pytree shaped as the output, leading axis N)."""
+    the output are those of ``fill`` (a pytree shaped and typed as the output, leading axis
+    N). Under ``vmap`` (a batched mask) every member makes the calls of the busiest one."""
     if call_size < 1:
         raise ParameterError(f"call_size must be >= 1, got {call_size}")
     mask = jnp.asarray(mask, bool)
     n = mask.shape[0]
+    if n == 0:
+        return fill
+    call_size = min(call_size, n)
     order = jnp.argsort(~mask, stable=True)  # the selected rows first
     order = jnp.concatenate([order, jnp.full(-(-n // call_size) * call_size - n, n, order.dtype)])
     n_calls = (jnp.sum(mask, dtype=jnp.int32) + call_size - 1) // call_size
