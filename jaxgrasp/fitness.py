@@ -226,7 +226,6 @@ def _screen_contacts(problem, fingers, contacts: chrom.Contacts, q_init) -> Eval
     radius, lo, hi = _finger_arrays(problem, fingers)
     q_mid = 0.5 * (lo + hi)
     bits = jnp.zeros((), jnp.int32)
-    flag = _flag
 
     points_h = jax.vmap(partial(objects.to_hand, obj))(contacts.points)
     normals_h = jax.vmap(partial(objects.rotate_to_hand, obj))(contacts.normals)
@@ -245,27 +244,27 @@ def _screen_contacts(problem, fingers, contacts: chrom.Contacts, q_init) -> Eval
     sol = solve(fingers, targets, q0)
     q = sol.q
     near_limit = jnp.any((q - lo < problem.limit_margin) | (hi - q < problem.limit_margin))
-    bits |= flag("ray_miss", ~jnp.all(contacts.hit))
-    bits |= flag("ik_failed", ~jnp.all(sol.success))
-    bits |= flag("joint_limit", near_limit)
+    bits |= _flag("ray_miss", ~jnp.all(contacts.hit))
+    bits |= _flag("ik_failed", ~jnp.all(sol.success))
+    bits |= _flag("joint_limit", near_limit)
 
     q_full = problem.q_rest.at[fingers].set(q)
     touching = jnp.zeros(q_full.shape[0], bool).at[problem.free_finger].set(
         problem.free_touching).at[fingers].set(True)
     caps = hand.link_capsules(problem.kin, q_full.reshape(-1))
     obj_gap, finger_gap, palm_gap = capsule_clearances(problem, caps, touching)
-    bits |= flag("collision_object", obj_gap < problem.margin)
-    bits |= flag("collision_fingers", finger_gap < problem.margin)
-    bits |= flag("collision_palm", palm_gap < problem.margin)
+    bits |= _flag("collision_object", obj_gap < problem.margin)
+    bits |= _flag("collision_fingers", finger_gap < problem.margin)
+    bits |= _flag("collision_palm", palm_gap < problem.margin)
     if problem.check_holds:
-        bits |= flag("gait_clash", gait_clash(problem, caps))
+        bits |= _flag("gait_clash", gait_clash(problem, caps))
     forbidden = jax.vmap(lambda p, n: objects.forbidden_mask(obj, p, n))(
         contacts.points, contacts.normals
     )
-    bits |= flag("forbidden_region", jnp.any(forbidden))
+    bits |= _flag("forbidden_region", jnp.any(forbidden))
 
     fc, margin = closure.force_closure(points_h, -normals_h, obj.mu)
-    bits |= flag("no_force_closure", ~fc | (margin < problem.min_closure_margin))
+    bits |= _flag("no_force_closure", ~fc | (margin < problem.min_closure_margin))
     zero = jnp.zeros((), points_h.dtype)
     return Evaluation(
         fitness=jnp.full((), jnp.inf, points_h.dtype),
@@ -379,10 +378,8 @@ def screen_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     in_bounds = jnp.all((safe >= problem.gene_lo) & (safe <= problem.gene_hi))
     ev = _screen_contacts(problem, problem.fingers, decode(problem, safe), None)
     inside = chrom.centre_inside(problem.obj.shape, safe) & in_bounds
-    extra = jnp.where(finite, 0, REASON_BIT["not_finite"]) | jnp.where(
-        inside, 0, REASON_BIT["centre_outside"]
-    )
-    return ev._replace(reasons=ev.reasons | extra.astype(jnp.int32))
+    extra = _flag("not_finite", ~finite) | _flag("centre_outside", ~inside)
+    return ev._replace(reasons=ev.reasons | extra)
 
 
 @jax.jit
@@ -392,8 +389,7 @@ def finish_one(problem, screened: Evaluation) -> Evaluation:
     ev = _finish_contacts(problem, problem.fingers, screened)
     bits = ev.reasons
     if problem.check_holds:
-        fails = _holds_fail(problem, ev.contacts_object, ev.normals_object)
-        bits |= jnp.where(fails, REASON_BIT["gait_hold"], 0).astype(jnp.int32)
+        bits |= _flag("gait_hold", _holds_fail(problem, ev.contacts_object, ev.normals_object))
     feasible = bits == 0
     score = ev.fitness
     horizon = problem.ahead_pos.shape[0]

@@ -625,9 +625,10 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
                 _log.info("plan %d stopped at %s: planning again from the start (attempt %d)",
                           i, format_amplitude(best[i].summary.amplitude_reached, tasks[i].unit),
                           attempt + 1)
-        run_key = lambda k: k if attempt == 0 else jax.random.fold_in(k, attempt)  # noqa: B023
-        plans = _drive([_plan(hand, problems[i], tasks[i], run_key(keys[i]), config, initial[i])
-                        for i in todo], config)
+        run_keys = [keys[i] if attempt == 0 else jax.random.fold_in(keys[i], attempt)
+                    for i in todo]
+        plans = _drive([_plan(hand, problems[i], tasks[i], k, config, initial[i])
+                        for i, k in zip(todo, run_keys, strict=True)], config)
         for i, p in zip(todo, plans, strict=True):
             spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
             if best[i] is None or rank(p) > rank(best[i]):

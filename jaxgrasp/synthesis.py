@@ -62,12 +62,10 @@ def population_fitness(problem, x: jnp.ndarray, problem_axis: int | None = None)
     call_size = max(FINISH_ROWS, -(-x.shape[0] // FINISH_CALLS))
     if backend.on_gpu() or call_size >= x.shape[0]:
         ev = finish(problem, screened)
-    elif problem_axis is None:
-        ev = sharding.masked(partial(finish, problem), screened, screened.reasons == 0,
-                             call_size=call_size, fill=screened)
-    else:
-        ev = sharding.masked(lambda rows: finish(*rows), (problem, screened),
-                             screened.reasons == 0, call_size=call_size, fill=screened)
+    else:  # a row's problem goes with it when each row has its own
+        fn, rows = ((partial(finish, problem), screened) if problem_axis is None
+                    else (lambda rows: finish(*rows), (problem, screened)))
+        ev = sharding.masked(fn, rows, screened.reasons == 0, call_size=call_size, fill=screened)
     return ev.fitness, ev.feasible
 
 
