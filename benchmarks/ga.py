@@ -38,7 +38,7 @@ from benchmarks.reference import (
     inside,
     reference_evaluate,
 )
-from jaxgrasp import ga
+from jaxgrasp import backend, ga
 from jaxgrasp.hand import load_hand
 from jaxgrasp.objects import caps, make_object
 from jaxgrasp.problem import make_problem
@@ -84,20 +84,25 @@ def converged_synthesis(problem, seeds: int) -> dict:
             "loadavg": os.getloadavg()[0]}
 
 
-def batched_runs(problem, runs: int, chunks: int | None, converged: bool = False) -> dict:
+def batched_runs(problem, runs: int, chunks: int | None, converged: bool = False,
+                 tail_rows: tuple[int, ...] | None = None) -> dict:
     """`runs` syntheses of exactly GENERATIONS generations (`converged`: the paper's GA to its
-    stability stop) in one compiled call, a round's evaluation split into `chunks` calls
-    (`ga.evolve_many`; None: its default)."""
+    stability stop) in one compiled call, a round's evaluation split into `chunks` calls, the
+    last of the fewest `tail_rows` rows that hold those left (`ga.evolve_many`; None: its
+    defaults)."""
     config = ga.GAConfig.paper()
     if not converged:
         config = config.replace(max_generations=GENERATIONS, stable_generations=0)
     chunks = ga.default_chunks(runs * config.n_children) if chunks is None else chunks
+    if tail_rows is None:
+        tail_rows = ga.TAIL_ROWS["gpu" if backend.on_gpu() else "cpu"]
     keys = ga.run_keys(jax.random.key(2), runs)
     start = time.perf_counter()
-    block(synthesize_many(problem, keys, config, chunks=chunks))
+    run = lambda: block(synthesize_many(problem, keys, config, chunks=chunks, tail_rows=tail_rows))
+    run()
     compile_s = time.perf_counter() - start  # includes the first run
     start = time.perf_counter()
-    out = block(synthesize_many(problem, keys, config, chunks=chunks))
+    out = run()
     run_s = time.perf_counter() - start
     evaluations = int(np.sum(np.asarray(out.evaluations)))
     rounds = np.asarray(out.evaluations) // config.n_children
@@ -107,7 +112,7 @@ def batched_runs(problem, runs: int, chunks: int | None, converged: bool = False
             "generations_per_run": {"median": float(np.median(generations)),
                                     "min": int(generations.min()),
                                     "max": int(generations.max())},
-            "chunks": chunks,
+            "chunks": chunks, "tail_rows": list(tail_rows),
             "compile_and_first_run_s": compile_s,
             "run_s": run_s, "runs_per_s": runs / run_s, "evaluations": evaluations,
             "crossover_rounds": config.crossover_rounds,
@@ -191,6 +196,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--chunks", type=int,
                         help="calls a round's evaluation is split into (default: "
                              "ga.default_chunks)")
+    parser.add_argument("--tail-rows", type=lambda s: tuple(int(v) for v in s.split(",") if v),
+                        help="sizes of a round's smaller last call, comma-separated ('': none; "
+                             "default: ga.TAIL_ROWS)")
     parser.add_argument("--to-convergence", action="store_true",
                         help="also run the batched runs to convergence (the paper's stability "
                              "stop; issue 7's target: 10,000 in 10 s on an H100)")
@@ -206,7 +214,7 @@ def main(argv=None) -> dict:
     single = converged_synthesis(problem, args.seeds)
     print(f"synthesize: compile {single['compile_s']:.1f} s, run {single['run_s'] * 1e3:.0f} ms "
           f"(median of {args.seeds}), fitness {single['median_fitness']:.4g}", flush=True)
-    many = batched_runs(problem, runs, args.chunks)
+    many = batched_runs(problem, runs, args.chunks, tail_rows=args.tail_rows)
     print(f"synthesize_many: {runs} runs in {many['run_s']:.2f} s", flush=True)
     payload = {"quick": args.quick, "versions": versions(), "problem": "cylinder, LMS, float32",
                "converged_synthesis": single, "batched": many}
@@ -219,7 +227,8 @@ def main(argv=None) -> dict:
         print(f"synthesize_many, chunks={base['chunks']}: {runs} runs in {base['run_s']:.2f} s",
               flush=True)
     if args.to_convergence:
-        converged = batched_runs(problem, runs, args.chunks, converged=True)
+        converged = batched_runs(problem, runs, args.chunks, converged=True,
+                                 tail_rows=args.tail_rows)
         payload["batched_to_convergence"] = converged
         batched.append(converged)
         print(f"synthesize_many to convergence: {runs} runs in {converged['run_s']:.2f} s",
@@ -228,7 +237,8 @@ def main(argv=None) -> dict:
                       else b["generations"])
     rows = [{"what": "synthesize (converged)", "compile_s": single["compile_s"],
              "run_s": single["run_s"], "fitness": single["median_fitness"]}] + [
-            {"what": f"synthesize_many R={runs}, {span(b)}, chunks={b['chunks']}",
+            {"what": f"synthesize_many R={runs}, {span(b)}, chunks={b['chunks']}"
+                     + (f", tails {b['tail_rows']}" if b["chunks"] > 1 and b["tail_rows"] else ""),
              "compile_s": b["compile_and_first_run_s"], "run_s": b["run_s"],
              "fitness": b["median_fitness"]} for b in batched]
     if pygad is not None:

@@ -696,6 +696,7 @@ def evolve_many(
     params_axis: int | None = 0,
     chunks: int | None = None,
     rows_fitness_fn: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]] | None = None,
+    tail_rows: tuple[int, ...] | None = None,
 ) -> GAResult:
     """``R`` independent runs in one computation: run ``r`` follows
     ``evolve(keys[r], partial(fitness_fn, params[r]), ...)`` alone.
@@ -705,9 +706,10 @@ def evolve_many(
     calls are made only for the rows whose fitness counts (`_evaluate_needed`): the going
     runs' rows, but in a mutation round only its picked mutants (a quarter of the rows with
     the paper's P_M). They go in calls of ``ceil(R n_children / chunks)`` rows, as many calls
-    as they fill, so the slow runs' last rounds and the mutation rounds cost a fraction of a
-    round of all rows (rounds per run vary: 214 to 387 for 100 generations of the paper's GA
-    on the cylinder, 10,000 runs; 64 to 476 in the planner's batches). ``chunks = 1``
+    as they fill, the last one of the fewest ``tail_rows`` that hold those left, so the slow
+    runs' last rounds and the mutation rounds cost a fraction of a round of all rows (rounds
+    per run vary: 214 to 387 for 100 generations of the paper's GA on the cylinder, 10,000
+    runs; 64 to 476 in the planner's batches). ``chunks = 1``
     evaluates every row of every run at every round (one call of R x ``n_children`` rows).
     ``evaluations`` counts a run's rounds' rows, as `evolve` does. A run's floats may differ
     by rounding from the run alone and with ``chunks`` (XLA compiles the fitness call of
@@ -732,6 +734,8 @@ def evolve_many(
         by its own params (``params_rows``: a leading (K,) axis), for calls that mix the rows
         of several runs (``chunks > 1`` with per-run params); None: ``fitness_fn`` once a
         row.
+      tail_rows: sizes of a smaller last call (``chunks > 1``; one more compiled fitness
+        call a size); None: `TAIL_ROWS` of the default backend.
 
     Returns a ``GAResult`` whose fields have a leading (R,) axis.
     """
@@ -741,6 +745,11 @@ def evolve_many(
     if not isinstance(chunks, int | np.integer) or chunks < 1:
         raise ParameterError(f"chunks must be an int >= 1, got {chunks!r}")
     chunks = min(int(chunks), max(n_runs * config.n_children, 1))
+    if tail_rows is None:
+        tail_rows = TAIL_ROWS["gpu" if backend.on_gpu() else "cpu"]
+    tail_rows = tuple(int(size) for size in tail_rows)
+    if any(size < 1 for size in tail_rows):
+        raise ParameterError(f"tail_rows must be sizes >= 1, got {tail_rows}")
     rows_fitness_fn = rows_fitness_fn or _one_row_each(fitness_fn)
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
     lo_axis, hi_axis = bound_axis(lo), bound_axis(hi)
@@ -756,7 +765,8 @@ def evolve_many(
             states, params, lo, hi)
         going = ~states.done
         scores = _evaluate_needed(fitness_fn, rows_fitness_fn, params, params_axis,
-                                  candidates, proposals["needed"] & going[:, None], chunks)
+                                  candidates, proposals["needed"] & going[:, None], chunks,
+                                  tail_rows)
         after = jax.vmap(partial(_accept, config=config))(states, proposals, *scores)
         freeze = lambda old, new: jnp.where(
             going.reshape(going.shape + (1,) * (new.ndim - 1)), new, old)
@@ -774,6 +784,12 @@ def evolve_many(
 #: 20 runs with their own problems (480 rows): 4 calls 1.6x faster than one in all, 8 calls as 4.
 CALL_ROWS = {"cpu": 120, "gpu": 100_000}
 MAX_CALLS = 4
+#: Sizes of `evolve_many`'s smaller last fitness call, by backend. A GPU call's time has a
+#: fixed part and one that grows with its rows (the paper GA's rounds, H200: 1.9 ms for 2,400
+#: rows, about 12 ms for 120,000), so the rows left after the full calls (all rows of the slow
+#: runs' last rounds) go into the smallest of these calls that holds them; a CPU's call time
+#: grows with its rows from a few rows on (no tail).
+TAIL_ROWS = {"cpu": (), "gpu": (30_000, 7_500, 2_000)}
 
 
 def default_chunks(rows: int) -> int:
@@ -784,12 +800,12 @@ def default_chunks(rows: int) -> int:
 
 
 def _evaluate_needed(fitness_fn, rows_fitness_fn, params, params_axis, candidates, needed,
-                     chunks):
+                     chunks, tail_sizes):
     """`_evaluate` of the rows whose fitness counts (``needed`` (R, M): the going runs' rows
     but a mutation round's unpicked mutants and padding), each by its run's ``params``, in
-    calls of ``ceil(R M / chunks)`` rows, as many as the counted rows fill
-    (`sharding.masked`); the other rows get fitness ``inf``, infeasible. Returns
-    (fitness (R, M), feasible (R, M))."""
+    calls of ``ceil(R M / chunks)`` rows, as many as the counted rows fill, the last one of
+    the fewest ``tail_sizes`` rows that hold those left (`sharding.masked`); the other rows get
+    fitness ``inf``, infeasible. Returns (fitness (R, M), feasible (R, M))."""
     n_runs, rows = candidates.shape[:2]
     if chunks == 1:
         return jax.vmap(lambda p, x: _evaluate(partial(fitness_fn, p), x),
@@ -805,7 +821,8 @@ def _evaluate_needed(fitness_fn, rows_fitness_fn, params, params_axis, candidate
     fill = (jnp.full((total,), jnp.inf, candidates.dtype), jnp.zeros((total,), bool))
     batch = (candidates.reshape((total,) + candidates.shape[2:]), jnp.arange(total) // rows)
     fitness, feasible = sharding.masked(call, batch, needed.reshape(total),
-                                        call_size=-(-total // chunks), fill=fill)
+                                        call_size=-(-total // chunks), fill=fill,
+                                        tail_sizes=tail_sizes)
     return fitness.reshape(n_runs, rows), feasible.reshape(n_runs, rows)
 
 

@@ -11,8 +11,9 @@ the leading axis ``N``. Row ``i`` of the output must depend on row ``i`` of the 
 * ``chunked`` runs ``fn`` on chunks of ``chunk_size`` rows one after the other
   (``lax.map``), so only one chunk's intermediates live at a time.
 * ``masked`` runs ``fn`` only on the rows a mask selects, ``call_size`` at a time, in as
-  many calls as they fill: the rows left out cost nothing (the GA's counted rows, the
-  grasps that pass the evaluator's cheap checks).
+  many calls as they fill (the last one smaller where one of ``tail_sizes`` holds its rows): the
+  rows left out cost nothing (the GA's counted rows, the grasps that pass the evaluator's
+  cheap checks).
 
 The first two pad the batch (repeating its last row, a valid input) to a whole number of
 shards / chunks and drop the padding from the output; ``masked`` pads only its order of
@@ -97,13 +98,18 @@ def chunked(fn: BatchedFn, batch: Any, *params: Any, chunk_size: int) -> Any:
 
 
 def masked(fn: BatchedFn, batch: Any, mask: jax.Array, *params: Any, call_size: int,
-           fill: Any) -> Any:
+           fill: Any, tail_sizes: Sequence[int] = ()) -> Any:
     """``fn(batch, *params)`` on the rows where ``mask`` (N,) holds, ``call_size`` rows a call
     in as many calls as they fill (a ``fori_loop`` of dynamic trip count); the other rows of
     the output are those of ``fill`` (a pytree shaped and typed as the output, leading axis
-    N). Under ``vmap`` (a batched mask) every member makes the calls of the busiest one."""
+    N). With ``tail_sizes`` (each < ``call_size``), the rows left after the full calls go into
+    one call of the smallest of these sizes that holds them (one more compiled call a size:
+    cheaper where a call's cost has a large part that grows with its rows). Under ``vmap``
+    (a batched mask) every member makes the calls of the busiest one."""
     if call_size < 1:
         raise ParameterError(f"call_size must be >= 1, got {call_size}")
+    if any(size < 1 for size in tail_sizes):
+        raise ParameterError(f"tail sizes must be >= 1, got {tuple(tail_sizes)}")
     mask = jnp.asarray(mask, bool)
     n = mask.shape[0]
     if n == 0:
@@ -111,16 +117,27 @@ def masked(fn: BatchedFn, batch: Any, mask: jax.Array, *params: Any, call_size: 
     call_size = min(call_size, n)
     order = jnp.argsort(~mask, stable=True)  # the selected rows first
     order = jnp.concatenate([order, jnp.full(-(-n // call_size) * call_size - n, n, order.dtype)])
-    n_calls = (jnp.sum(mask, dtype=jnp.int32) + call_size - 1) // call_size
+    count = jnp.sum(mask, dtype=jnp.int32)
 
-    def call(i, out):
-        index = jax.lax.dynamic_slice_in_dim(order, i * call_size, call_size)  # n: padding
-        rows = jnp.minimum(index, n - 1)
-        result = fn(jax.tree.map(lambda x: jnp.asarray(x)[rows], batch), *params)
-        written = jnp.where(mask[rows], index, n)  # the selected rows only
-        return jax.tree.map(lambda o, r: o.at[written].set(r, mode="drop"), out, result)
+    def calls(size, start, n_calls, out):
+        def call(i, out):
+            index = jax.lax.dynamic_slice_in_dim(order, start + i * size, size)  # n: padding
+            rows = jnp.minimum(index, n - 1)
+            result = fn(jax.tree.map(lambda x: jnp.asarray(x)[rows], batch), *params)
+            written = jnp.where(mask[rows], index, n)  # the selected rows only
+            return jax.tree.map(lambda o, r: o.at[written].set(r, mode="drop"), out, result)
+        return jax.lax.fori_loop(0, n_calls, call, out)
 
-    return jax.lax.fori_loop(0, n_calls, call, fill)
+    sizes = sorted({size for size in tail_sizes if size < call_size}, reverse=True)
+    if not sizes:
+        return calls(call_size, 0, (count + call_size - 1) // call_size, fill)
+    full, left = count // call_size, count % call_size
+    bounds = [call_size, *sizes, 0]  # a tail of `size` holds (next smaller size, size] rows
+    out = calls(call_size, 0, full + (left > bounds[1]), fill)
+    for size, below in zip(sizes, bounds[2:], strict=True):
+        fits = (left > below) & (left <= size)
+        out = calls(size, full * call_size, fits.astype(jnp.int32), out)
+    return out
 
 
 def sharded_map(

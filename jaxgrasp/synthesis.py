@@ -153,12 +153,13 @@ def synthesize(problem, key: jax.Array, config: ga.GAConfig | None = None) -> Sy
     return _result(_run_jit(problem, key, config or ga.GAConfig.paper()), problem)
 
 
-@partial(jax.jit, static_argnames=("config", "batched_problem", "chunks"))
-def _run_many(problem, keys, config, batched_problem, chunks):
+@partial(jax.jit, static_argnames=("config", "batched_problem", "chunks", "tail_rows"))
+def _run_many(problem, keys, config, batched_problem, chunks, tail_rows):
     return ga.evolve_many(keys, population_fitness, problem, _sample, problem.gene_lo,
                           problem.gene_hi, _periodic(), config,
                           params_axis=0 if batched_problem else None, chunks=chunks,
-                          rows_fitness_fn=partial(population_fitness, problem_axis=0))
+                          rows_fitness_fn=partial(population_fitness, problem_axis=0),
+                          tail_rows=tail_rows)
 
 
 _evaluate_all_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
@@ -188,7 +189,7 @@ def evaluate_runs(problem, runs: jnp.ndarray) -> fitness.Evaluation:
 
 def synthesize_many(
     problem, keys: jax.Array, config: ga.GAConfig | None = None, *, batched_problem: bool = False,
-    chunks: int | None = None,
+    chunks: int | None = None, tail_rows: tuple[int, ...] | None = None,
 ) -> Synthesis:
     """`R` independent syntheses in one compiled call (`ga.evolve_many`).
 
@@ -197,9 +198,11 @@ def synthesize_many(
     of one shape kind then vary per run without recompiling. `chunks`: the fitness calls a
     round of all rows is split into, so that finished runs and unpicked mutants are not
     evaluated (1: every row of every run at every round, in one call; None:
-    `ga.default_chunks`).
+    `ga.default_chunks`), and `tail_rows` the sizes of a smaller last call (None:
+    `ga.TAIL_ROWS`).
     """
-    res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem, chunks)
+    res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem, chunks,
+                    tail_rows)
     return _result(res, problem, batched_problem)
 
 

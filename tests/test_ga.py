@@ -89,11 +89,12 @@ def assert_states_equal(a, b):
         np.testing.assert_array_equal(as_numbers(x), as_numbers(y))
 
 
-def evolve_batch(config, chunks=None):
+def evolve_batch(config, chunks=None, tail_rows=None):
     """Runs in one call; ``lo`` is shared (D,) or per run (R, D)."""
     return jax.jit(
         lambda keys, params, lo: ga.evolve_many(
-            keys, sphere_fitness, params, box_sampler, lo, HI, PERIODIC, config, chunks=chunks
+            keys, sphere_fitness, params, box_sampler, lo, HI, PERIODIC, config, chunks=chunks,
+            tail_rows=tail_rows,
         )
     )
 
@@ -220,18 +221,21 @@ def test_thousand_runs_in_one_call_equal_runs_alone(thousand_runs):
 def test_runs_with_only_counted_rows_evaluated_equal_every_row_evaluated(paper_runs):
     """``chunks`` only changes which rows are evaluated (the going runs' counted ones), not
     what a run does: 16 runs (one with nothing feasible, done after its initial rounds) with
-    every row evaluated (1 call) and only the counted rows (3 calls a round at most)."""
+    every row evaluated (1 call) and only the counted rows (3 calls a round at most, then
+    also with the last rows in a call of 40 or 10)."""
     params, _ = paper_runs
     params = {**params, "radius": params["radius"].at[5].set(-1.0)}
     keys = ga.run_keys(jax.random.key(3), 16)
-    whole, counted = (evolve_batch(PAPER, chunks)(keys, params, LO) for chunks in (1, 3))
+    whole, counted, tailed = (evolve_batch(PAPER, chunks, tail)(keys, params, LO)
+                              for chunks, tail in ((1, ()), (3, ()), (3, (40, 10))))
     assert not counted.feasible_found[5] and counted.feasible_found.sum() == 15
     assert len(set(np.asarray(counted.generations).tolist())) > 2  # runs stop at other rounds
-    for a, b in zip(jax.tree.leaves(counted), jax.tree.leaves(whole), strict=True):
-        if np.issubdtype(a.dtype, np.floating):
-            np.testing.assert_allclose(a, b, rtol=BATCH_RTOL)
-        else:
-            np.testing.assert_array_equal(a, b)
+    for result in (counted, tailed):
+        for a, b in zip(jax.tree.leaves(result), jax.tree.leaves(whole), strict=True):
+            if np.issubdtype(a.dtype, np.floating):
+                np.testing.assert_allclose(a, b, rtol=BATCH_RTOL)
+            else:
+                np.testing.assert_array_equal(a, b)
 
 
 def row_sums(params, x):
@@ -240,9 +244,10 @@ def row_sums(params, x):
 
 
 def test_only_counted_rows_are_evaluated():
-    """8 runs of 6 rows in calls of 12 rows (8 counted rows: one call; 18: two; none): each
-    counted row by its own run's params (the rows-fitness of several runs' rows, and the
-    default one, a call a row); the other rows get inf, infeasible."""
+    """8 runs of 6 rows in calls of 12 rows (8 counted rows: one call; 18: two; none), or with
+    a last call of 8 rows: each counted row by its own run's params (the rows-fitness of
+    several runs' rows, and the default one, a call a row); the other rows get inf,
+    infeasible."""
     params = make_params(jax.random.key(20), 8)
     candidates = jax.vmap(partial(box_sampler, None, m=6))(jax.random.split(jax.random.key(21), 8))
     one_call = np.zeros((8, 6), bool)
@@ -253,9 +258,10 @@ def test_only_counted_rows_are_evaluated():
     def rows_sums(row_params, x):  # rows of several runs, each with its own params
         return jnp.sum(x, axis=-1) + row_params["radius"], jnp.ones(x.shape[0], bool)
 
-    for rows_fitness in (rows_sums, ga._one_row_each(row_sums)):
+    for rows_fitness, tail_sizes in ((rows_sums, ()), (ga._one_row_each(row_sums), ()),
+                                     (rows_sums, (8,))):
         evaluate = jax.jit(partial(ga._evaluate_needed, row_sums, rows_fitness, params_axis=0,
-                                   chunks=4))
+                                   chunks=4, tail_sizes=tail_sizes))
         for needed in (one_call, two_calls, np.zeros((8, 6), bool)):
             fitness, feasible = evaluate(params, candidates=candidates, needed=needed)
             np.testing.assert_array_equal(np.isfinite(np.asarray(fitness)), needed)
@@ -267,6 +273,9 @@ def test_only_counted_rows_are_evaluated():
     with pytest.raises(ParameterError, match="chunks"):
         ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
                        LO, HI, PERIODIC, SHORT, chunks=0)
+    with pytest.raises(ParameterError, match="tail_rows"):
+        ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
+                       LO, HI, PERIODIC, SHORT, chunks=2, tail_rows=(8, 0))
 
 
 def test_a_mutation_round_counts_only_its_picked_mutants():

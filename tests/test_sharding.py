@@ -85,14 +85,19 @@ def test_chunked_equals_unchunked(chunk_size):
     assert np.array_equal(out["draw"], plain["draw"])
 
 
-@pytest.mark.parametrize("call_size", [1, 3, 11, 40])
-def test_masked_computes_the_selected_rows_and_fills_the_others(call_size):
+@pytest.mark.parametrize(("call_size", "tail_sizes"),
+                         [(1, ()), (3, ()), (11, ()), (40, ()), (3, (2,)), (4, (1,)), (4, (3,)),
+                          (4, (3, 2))])
+def test_masked_computes_the_selected_rows_and_fills_the_others(call_size, tail_sizes):
+    """Five rows selected; the rows left after the full calls in a smaller last call (one
+    row, with calls of 4; two, with calls of 3)."""
     batch, params = _inputs(11)
     mask = np.array([1, 0, 0, 1, 1, 0, 1, 0, 0, 0, 1], bool)
     plain = _plain(batch, params)
     fill = jax.tree.map(jnp.zeros_like, plain)
     out = jax.jit(lambda b, p, m: sharding.masked(_kernel, b, m, p, call_size=call_size,
-                                                  fill=fill))(batch, params, mask)
+                                                  fill=fill, tail_sizes=tail_sizes))(
+        batch, params, mask)
     chosen = jax.tree.map(lambda a: a[mask], out), jax.tree.map(lambda a: a[mask], plain)
     assert _ulps(*chosen) <= ROW_ULPS
     for leaf in jax.tree.leaves(out):
@@ -102,6 +107,23 @@ def test_masked_computes_the_selected_rows_and_fills_the_others(call_size):
     assert all(not np.asarray(leaf).any() for leaf in jax.tree.leaves(none))
     with pytest.raises(ParameterError, match="call_size"):
         sharding.masked(_kernel, batch, mask, params, call_size=0, fill=fill)
+    with pytest.raises(ParameterError, match="tail sizes"):
+        sharding.masked(_kernel, batch, mask, params, call_size=3, fill=fill, tail_sizes=(2, 0))
+
+
+@pytest.mark.parametrize(("call_size", "tail_sizes", "sizes"),
+                         [(3, (2,), [3, 3, 3, 2, 2]), (4, (3,), [4, 4, 4, 4, 3]),
+                          (4, (1, 3), [4, 4, 4, 4, 1]), (3, (1,), [3] * 5),
+                          (2, (1, 5), [2] * 4 + [1]), (5, (2,), [5] * 5), (3, (), [3] * 5),
+                          (8, (6, 3), [6] * 5)])
+def test_masked_gives_the_rows_left_to_the_smallest_tail_call_they_fit(call_size, tail_sizes,
+                                                                         sizes):
+    mask = np.array([1, 0, 0, 1, 1, 0, 1, 0, 0, 0, 1], bool)
+    size_of_call = lambda x: jnp.full(x.shape[0], x.shape[0])
+    out = jax.jit(lambda m: sharding.masked(size_of_call, jnp.zeros(11), m, call_size=call_size,
+                                            fill=jnp.zeros(11, int), tail_sizes=tail_sizes))(mask)
+    assert np.asarray(out)[mask].tolist() == sizes
+    assert not np.asarray(out)[~mask].any()
 
 
 def test_chunked_keeps_float64():
