@@ -787,9 +787,12 @@ MAX_CALLS = 4
 #: Sizes of `evolve_many`'s smaller last fitness call, by backend. A GPU call's time has a
 #: fixed part and one that grows with its rows (the paper GA's rounds, H200: 1.9 ms for 2,400
 #: rows, about 12 ms for 120,000), so the rows left after the full calls (all rows of the slow
-#: runs' last rounds) go into the smallest of these calls that holds them; a CPU's call time
-#: grows with its rows from a few rows on (no tail).
-TAIL_ROWS = {"cpu": (), "gpu": (30_000, 7_500, 2_000)}
+#: runs' last rounds) go into one call of 10,000 when they fit. Measured on H200s, 10,000 runs
+#: x 100 generations: 10.84 s (counted rows, this tail) against 13.34 s with every row
+#: evaluated, one process (the tail alone not timed apart); a ladder of 30,000 / 7,500 / 2,000
+#: took 13.41 s on another H200 (not adopted; unexplained).
+#: A CPU's call time grows with its rows from a few rows on (no tail).
+TAIL_ROWS = {"cpu": (), "gpu": (10_000,)}
 
 
 def default_chunks(rows: int) -> int:
