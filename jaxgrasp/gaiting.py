@@ -69,6 +69,8 @@ from jaxgrasp.plan import (
 from jaxgrasp.problem import at_pose
 
 _log = logging.getLogger(__name__)
+#: How a plan's failure starts when its initial grasp is infeasible.
+NO_INITIAL_GRASP = "no feasible initial grasp"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -613,9 +615,14 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     return _attempts(hand, problems, tasks, keys, config, initial)
 
 
+def _no_initial_grasp(plan: Plan) -> bool:
+    return (plan.summary.failure or "").startswith(NO_INITIAL_GRASP)
+
+
 def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
     """The plans of `_plan` (driven together), those that stop short planned again with the
-    next key, up to `config.attempts` in all (`PlannerConfig.attempts`)."""
+    next key, up to `config.attempts` in all (`PlannerConfig.attempts`), but for a plan given
+    an infeasible initial grasp (another key gives the same)."""
     best, spent, made = [None] * len(problems), [0.0] * len(problems), [0] * len(problems)
     todo = range(len(problems))
     rank = lambda plan: (plan.summary.completed, plan.summary.amplitude_reached)  # noqa: E731
@@ -633,7 +640,8 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
             spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
             if best[i] is None or rank(p) > rank(best[i]):
                 best[i] = p
-        todo = [i for i in todo if not best[i].summary.completed]
+        todo = [i for i in todo if not best[i].summary.completed
+                and not (initial[i] is not None and _no_initial_grasp(best[i]))]
         if not todo:
             break
     return [dataclasses.replace(p, summary=dataclasses.replace(p.summary, planning_time_s=s,
@@ -688,7 +696,7 @@ def _plan(hand, problem, task, key, config, initial):
            else (yield from _initial_grasp(problem, sub, config, first_window)))
     ev0 = syn.evaluation
     if not bool(ev0.feasible):
-        failure = "no feasible initial grasp: " + ", ".join(fitness.reason_names(int(ev0.reasons)))
+        failure = f"{NO_INITIAL_GRASP}: " + ", ".join(fitness.reason_names(int(ev0.reasons)))
         return _finish(hand, problem, task, builder, limits, regrasps, start, failure)
     _log.info("%6.0f s  initial grasp, fitness %.4f", time.perf_counter() - start,
               float(ev0.fitness))

@@ -9,6 +9,7 @@ re-checked for force closure with the qhull Ferrari–Canny reference.
 
 import dataclasses
 from functools import partial
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -67,7 +68,8 @@ def test_a_plan_that_stops_short_is_planned_again_with_another_key(
         lms, cylinder_problem, small_planner, monkeypatch):
     """`PlannerConfig.attempts`: with every regrasp failing, each of 3 attempts plans from the
     start on its own key (`fold_in(key, a)`), the furthest is kept and the summary counts
-    them, the time summed; a plan that completes is made once."""
+    them, the time summed; a plan that completes is made once, and so is one given an
+    infeasible initial grasp."""
     keys = []
 
     def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
@@ -87,6 +89,12 @@ def test_a_plan_that_stops_short_is_planned_again_with_another_key(
     short = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 10),
                          jax.random.key(0), config)
     assert short.summary.completed and short.summary.attempts == 1
+    infeasible = SimpleNamespace(evaluation=SimpleNamespace(feasible=np.False_,
+                                                            reasons=np.int32(1)))
+    given = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 10),
+                         jax.random.key(0), config, initial=infeasible)
+    s = given.summary  # another key gives the same infeasible grasp: planned once
+    assert s.attempts == 1 and s.failure.startswith(gaiting.NO_INITIAL_GRASP)
 
 
 def test_plan_progresses(rotation_plan):
