@@ -103,12 +103,14 @@ class PlannerConfig:
       synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
       of force closure hold in theory only.
     window: tracking (and lookahead) steps per compiled scan.
-    ga: the GA's configuration: the paper's, capped at 100 generations and 64 rounds of
-      initial draws. A batch of runs lasts as long as its slowest run, and most regrasp
-      options find no feasible grasp at all: a run that has found none in 64 rounds (1,536
-      draws) gives up, and one that found some starts from those (repeated). On the 180°
-      demo (seeds 0 and 1) these caps planned as many regrasps (5 and 7) as 200 generations
-      and 256 rounds did, 2.2× and 1.7× faster (`docs/status.md`, session 14).
+    ga: the GA's configuration: the paper's, capped at 40 generations (the paper finds its
+      GA stable after about 30) and 64 rounds of initial draws. A batch of runs lasts as
+      long as its slowest run, and most regrasp options find no feasible grasp at all: a run
+      that has found none in 64 rounds (1,536 draws) gives up, and one that found some
+      starts from those (repeated). On the 180° demo, seeds 1-3 (session 25,
+      `results/plan-ga-generations-session25-cpu.log`): 100 generations 37.0 / 42.4 / 48.8
+      s, 40 generations 24.8 / 20.1 / 31.6 s, every plan complete with 5-7 regrasps either
+      way (one run per option instead of two: one plan of three stopped short).
     """
 
     regrasp_runs: int = 2
@@ -126,7 +128,7 @@ class PlannerConfig:
     attempts: int = 2
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
-        default_factory=lambda: ga.GAConfig.paper().replace(max_generations=100,
+        default_factory=lambda: ga.GAConfig.paper().replace(max_generations=40,
                                                             max_init_retries=63)
     )
 
