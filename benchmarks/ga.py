@@ -38,7 +38,7 @@ from benchmarks.reference import (
     inside,
     reference_evaluate,
 )
-from jaxgrasp import backend, ga
+from jaxgrasp import ga
 from jaxgrasp.hand import load_hand
 from jaxgrasp.objects import caps, make_object
 from jaxgrasp.problem import make_problem
@@ -88,14 +88,13 @@ def batched_runs(problem, runs: int, chunks: int | None, converged: bool = False
                  tail_rows: tuple[int, ...] | None = None) -> dict:
     """`runs` syntheses of exactly GENERATIONS generations (`converged`: the paper's GA to its
     stability stop) in one compiled call, a round's evaluation split into `chunks` calls, the
-    last of the fewest `tail_rows` rows that hold those left (`ga.evolve_many`; None: its
+    last of the smallest of `tail_rows` that holds those left (`ga.evolve_many`; None: its
     defaults)."""
     config = ga.GAConfig.paper()
     if not converged:
         config = config.replace(max_generations=GENERATIONS, stable_generations=0)
     chunks = ga.default_chunks(runs * config.n_children) if chunks is None else chunks
-    if tail_rows is None:
-        tail_rows = ga.TAIL_ROWS["gpu" if backend.on_gpu() else "cpu"]
+    tail_rows = ga.default_tail_rows() if tail_rows is None else tail_rows
     keys = ga.run_keys(jax.random.key(2), runs)
     start = time.perf_counter()
     run = lambda: block(synthesize_many(problem, keys, config, chunks=chunks, tail_rows=tail_rows))

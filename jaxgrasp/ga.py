@@ -706,7 +706,7 @@ def evolve_many(
     calls are made only for the rows whose fitness counts (`_evaluate_needed`): the going
     runs' rows, but in a mutation round only its picked mutants (a quarter of the rows with
     the paper's P_M). They go in calls of ``ceil(R n_children / chunks)`` rows, as many calls
-    as they fill, the last one of the fewest ``tail_rows`` that hold those left, so the slow
+    as they fill, the last one of the smallest of ``tail_rows`` that holds those left, so the slow
     runs' last rounds and the mutation rounds cost a fraction of a round of all rows (rounds
     per run vary: 214 to 387 for 100 generations of the paper's GA on the cylinder, 10,000
     runs; 64 to 476 in the planner's batches). ``chunks = 1``
@@ -745,11 +745,11 @@ def evolve_many(
     if not isinstance(chunks, int | np.integer) or chunks < 1:
         raise ParameterError(f"chunks must be an int >= 1, got {chunks!r}")
     chunks = min(int(chunks), max(n_runs * config.n_children, 1))
-    if tail_rows is None:
-        tail_rows = TAIL_ROWS["gpu" if backend.on_gpu() else "cpu"]
+    tail_rows = default_tail_rows() if tail_rows is None else tail_rows
+    if not isinstance(tail_rows, tuple | list) or any(
+            not isinstance(size, int | np.integer) or size < 1 for size in tail_rows):
+        raise ParameterError(f"tail_rows must be a tuple of ints >= 1, got {tail_rows!r}")
     tail_rows = tuple(int(size) for size in tail_rows)
-    if any(size < 1 for size in tail_rows):
-        raise ParameterError(f"tail_rows must be sizes >= 1, got {tail_rows}")
     rows_fitness_fn = rows_fitness_fn or _one_row_each(fitness_fn)
     bound_axis = lambda bound: 0 if jnp.ndim(bound) == 2 else None
     lo_axis, hi_axis = bound_axis(lo), bound_axis(hi)
@@ -784,15 +784,21 @@ def evolve_many(
 #: 20 runs with their own problems (480 rows): 4 calls 1.6x faster than one in all, 8 calls as 4.
 CALL_ROWS = {"cpu": 120, "gpu": 100_000}
 MAX_CALLS = 4
-#: Sizes of `evolve_many`'s smaller last fitness call, by backend. A GPU call's time has a
-#: fixed part and one that grows with its rows (the paper GA's rounds, H200: 1.9 ms for 2,400
-#: rows, about 12 ms for 120,000), so the rows left after the full calls (all rows of the slow
-#: runs' last rounds) go into one call of 10,000 when they fit. Measured on H200s, 10,000 runs
-#: x 100 generations: 10.84 s (counted rows, this tail) against 13.34 s with every row
-#: evaluated, one process (the tail alone not timed apart); a ladder of 30,000 / 7,500 / 2,000
-#: took 13.41 s on another H200 (not adopted; unexplained).
+#: Sizes of `evolve_many`'s smaller last fitness call, by backend. A GPU round's time has a
+#: fixed part and one that grows with its rows (the paper's GA on an H200: 1.9 ms a round of
+#: 100 runs, 2,400 rows; 12.5 ms a round on average for 10,000 runs to convergence, in calls of
+#: 120,000 rows), so the rows left after the full calls (all rows of the slow runs' last
+#: rounds) go into one call of 10,000 when they fit. Measured on H200s, 10,000 runs x 100
+#: generations: 10.84 s (counted rows, this tail) against 13.34 s with every row evaluated,
+#: one process; the tail against none not timed (the runs were cut by their time limits); a
+#: ladder of 30,000 / 7,500 / 2,000 took 13.41 s on another H200 (not adopted; unexplained).
 #: A CPU's call time grows with its rows from a few rows on (no tail).
 TAIL_ROWS = {"cpu": (), "gpu": (10_000,)}
+
+
+def default_tail_rows() -> tuple[int, ...]:
+    """`TAIL_ROWS` of the default backend."""
+    return TAIL_ROWS["gpu" if backend.on_gpu() else "cpu"]
 
 
 def default_chunks(rows: int) -> int:
@@ -807,7 +813,7 @@ def _evaluate_needed(fitness_fn, rows_fitness_fn, params, params_axis, candidate
     """`_evaluate` of the rows whose fitness counts (``needed`` (R, M): the going runs' rows
     but a mutation round's unpicked mutants and padding), each by its run's ``params``, in
     calls of ``ceil(R M / chunks)`` rows, as many as the counted rows fill, the last one of
-    the fewest ``tail_sizes`` rows that hold those left (`sharding.masked`); the other rows get
+    the smallest of ``tail_sizes`` that holds those left (`sharding.masked`); the other rows get
     fitness ``inf``, infeasible. Returns (fitness (R, M), feasible (R, M))."""
     n_runs, rows = candidates.shape[:2]
     if chunks == 1:

@@ -95,7 +95,8 @@ class PlannerConfig:
       the plan ends at the furthest tracked pose.
     attempts: plans made from the start of the task, each with another key
       (`fold_in(key, a)` for attempt a >= 1), while they stop short: the first that completes
-      is kept, else the one that went furthest. A plan is random (the GA's draws): a grasp
+      is kept, else the one that went furthest; a plan given an infeasible initial grasp is
+      made once (its failure is the same on any key). A plan is random (the GA's draws): a grasp
       chosen at one regrasp may lead to a limit with no feasible regrasp, where another key's
       does not (the Allegro's 90° of the Ø 30 mm cylinder: seed 0 stops at 74°, seed 1
       completes).
@@ -103,14 +104,16 @@ class PlannerConfig:
       synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
       of force closure hold in theory only.
     window: tracking (and lookahead) steps per compiled scan.
-    ga: the GA's configuration: the paper's, capped at 40 generations (the paper finds its
-      GA stable after about 30) and 64 rounds of initial draws. A batch of runs lasts as
-      long as its slowest run, and most regrasp options find no feasible grasp at all: a run
-      that has found none in 64 rounds (1,536 draws) gives up, and one that found some
-      starts from those (repeated). On the 180° demo, seeds 1-3 (session 25,
-      `results/plan-ga-generations-session25-cpu.log`): 100 generations 37.0 / 42.4 / 48.8
-      s, 40 generations 24.8 / 20.1 / 31.6 s, every plan complete with 5-7 regrasps either
-      way (one run per option instead of two: one plan of three stopped short).
+    ga: the GA's configuration: the paper's, capped at 40 generations (the paper reports its
+      GA stable after about 30; ours, to its stability stop, runs a median 172 on the
+      cylinder, so most regrasp runs end at the cap) and 64 rounds of initial draws. A batch
+      of runs lasts as long as its slowest run, and most regrasp options find no feasible
+      grasp at all: a run that has found none in 64 rounds (1,536 draws) gives up, and one
+      that found some starts from those (repeated). On the 180° demo, seeds 1-3 (session
+      25, `benchmarks/results/plan-ga-generations-session25-cpu.log`): 100 generations 37.0
+      / 42.4 / 48.8 s, 40 generations 24.8 / 20.1 / 31.6 s, every plan complete with 5-7
+      regrasps either way (one run per option instead of two: one plan of three stopped
+      short).
     """
 
     regrasp_runs: int = 2

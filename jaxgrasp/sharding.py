@@ -102,10 +102,11 @@ def masked(fn: BatchedFn, batch: Any, mask: jax.Array, *params: Any, call_size: 
     """``fn(batch, *params)`` on the rows where ``mask`` (N,) holds, ``call_size`` rows a call
     in as many calls as they fill (a ``fori_loop`` of dynamic trip count); the other rows of
     the output are those of ``fill`` (a pytree shaped and typed as the output, leading axis
-    N). With ``tail_sizes`` (each < ``call_size``), the rows left after the full calls go into
-    one call of the smallest of these sizes that holds them (one more compiled call a size:
-    cheaper where a call's cost has a large part that grows with its rows). Under ``vmap``
-    (a batched mask) every member makes the calls of the busiest one."""
+    N). With ``tail_sizes``, the rows left after the full calls go into one call of the
+    smallest of these sizes that holds them (one more compiled call a size, sizes of at least
+    ``call_size`` (or N) ignored: cheaper where a call's cost has a large part that grows
+    with its rows). Under ``vmap`` (a batched mask) every member makes the full calls of the
+    busiest one and the tail call of every size that any member needs."""
     if call_size < 1:
         raise ParameterError(f"call_size must be >= 1, got {call_size}")
     if any(size < 1 for size in tail_sizes):

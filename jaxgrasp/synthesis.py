@@ -202,7 +202,7 @@ def synthesize_many(
     `ga.TAIL_ROWS`).
     """
     res = _run_many(problem, keys, config or ga.GAConfig.paper(), batched_problem, chunks,
-                    tail_rows)
+                    None if tail_rows is None else tuple(tail_rows))
     return _result(res, problem, batched_problem)
 
 

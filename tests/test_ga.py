@@ -273,9 +273,10 @@ def test_only_counted_rows_are_evaluated():
     with pytest.raises(ParameterError, match="chunks"):
         ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
                        LO, HI, PERIODIC, SHORT, chunks=0)
-    with pytest.raises(ParameterError, match="tail_rows"):
-        ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params, box_sampler,
-                       LO, HI, PERIODIC, SHORT, chunks=2, tail_rows=(8, 0))
+    for bad in ((8, 0), 8):
+        with pytest.raises(ParameterError, match="tail_rows"):
+            ga.evolve_many(ga.run_keys(jax.random.key(0), 2), sphere_fitness, params,
+                           box_sampler, LO, HI, PERIODIC, SHORT, chunks=2, tail_rows=bad)
 
 
 def test_a_mutation_round_counts_only_its_picked_mutants():

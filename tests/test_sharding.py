@@ -103,7 +103,7 @@ def test_masked_computes_the_selected_rows_and_fills_the_others(call_size, tail_
     for leaf in jax.tree.leaves(out):
         assert not np.asarray(leaf)[~mask].any()
     none = sharding.masked(_kernel, batch, np.zeros(11, bool), params, call_size=call_size,
-                           fill=fill)
+                           fill=fill, tail_sizes=tail_sizes)
     assert all(not np.asarray(leaf).any() for leaf in jax.tree.leaves(none))
     with pytest.raises(ParameterError, match="call_size"):
         sharding.masked(_kernel, batch, mask, params, call_size=0, fill=fill)
@@ -119,11 +119,30 @@ def test_masked_computes_the_selected_rows_and_fills_the_others(call_size, tail_
 def test_masked_gives_the_rows_left_to_the_smallest_tail_call_they_fit(call_size, tail_sizes,
                                                                          sizes):
     mask = np.array([1, 0, 0, 1, 1, 0, 1, 0, 0, 0, 1], bool)
-    size_of_call = lambda x: jnp.full(x.shape[0], x.shape[0])
-    out = jax.jit(lambda m: sharding.masked(size_of_call, jnp.zeros(11), m, call_size=call_size,
-                                            fill=jnp.zeros(11, int), tail_sizes=tail_sizes))(mask)
+    out = _sizes_of_calls(mask, call_size, tail_sizes)
     assert np.asarray(out)[mask].tolist() == sizes
     assert not np.asarray(out)[~mask].any()
+
+
+def _sizes_of_calls(mask, call_size, tail_sizes):
+    """Each selected row's value: the size of the call that computed it (0: not computed)."""
+    size_of_call = lambda x: x + x.shape[0]
+    n = mask.shape[-1]
+    masked = lambda m: sharding.masked(size_of_call, jnp.zeros(n, int), m, call_size=call_size,
+                                       fill=jnp.zeros(n, int), tail_sizes=tail_sizes)
+    return jax.jit(masked if mask.ndim == 1 else jax.vmap(masked))(mask)
+
+
+def test_masked_tails_reach_the_padding_repeat_sizes_and_vmap():
+    """Every row selected (11 = 2 calls of 4 + a tail of 3: its slice ends at the padded
+    order's end), a size given twice, and a batch of masks: each row's call as alone."""
+    every = np.ones(11, bool)
+    assert np.asarray(_sizes_of_calls(every, 4, (3,))).tolist() == [4] * 8 + [3] * 3
+    assert np.asarray(_sizes_of_calls(every, 4, (3, 3, 2))).tolist() == [4] * 8 + [3] * 3
+    masks = np.array([[1] * 11, [1, 0, 1] + [0] * 8, [0] * 11], bool)
+    alone = [np.asarray(_sizes_of_calls(m, 4, (3, 2))) for m in masks]
+    np.testing.assert_array_equal(_sizes_of_calls(masks, 4, (3, 2)), alone)
+    assert alone[1].tolist() == [2, 0, 2] + [0] * 8
 
 
 def test_chunked_keeps_float64():
