@@ -4,13 +4,17 @@ Run: ``python -m benchmarks.ga [--quick]``. On the paper's cylinder (LMS hand, f
 normalisation bounds estimated as `make_problem` does):
 
 1. ``synthesize`` with ``GAConfig.paper()`` run to convergence (the stability test), compile
-   apart, the median over ``--seeds`` keys of the run time (target: 50 ms on the 2-core CPU);
+   apart, the median over ``--seeds`` keys of the run time (target: 50 ms on the 2-core CPU;
+   ``--seeds 0`` skips it and (3));
 2. ``synthesize_many`` of R runs of exactly 100 generations (stability test off), R = 10,000
    (``--quick``: 16): compile, run time, runs/s and evaluations/s, rounds per run; its
    evaluation split into ``--chunks`` calls (default ``ga.default_chunks``), and again into
    ``--baseline-chunks`` (default 1: every row of every run evaluated at every round) in the
    same process, for ``speedup_vs_baseline_chunks``; with ``--to-convergence`` the R runs
-   once more, to the paper's stability stop (``batched_to_convergence``);
+   once more, to the paper's stability stop (``batched_to_convergence``); with
+   ``--tail-rows`` / ``--baseline-tail-rows`` the sizes of a round's smaller last call, the
+   baseline's runs (100 generations and to convergence) again in the same process for
+   ``speedup_vs_baseline_tail_rows``;
 3. pygad (the ``bench`` extra; skipped when not installed) with the paper's sizes (24
    individuals, 12 parents, 6 elites, mutation probability 0.25) driving the NumPy reference
    evaluator (`benchmarks/reference.py`): the wall time to reach the median fitness of (1),
@@ -186,18 +190,28 @@ def pygad_time_to_target(hand, problem, target: float, cap_s: float) -> dict:
             "loadavg": os.getloadavg()[0]}
 
 
+def sizes(text: str) -> tuple[int, ...]:
+    """Comma-separated sizes ('' for none)."""
+    return tuple(int(v) for v in text.split(",") if v)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="16 batched runs, 60 s pygad cap")
-    parser.add_argument("--seeds", type=int, default=5, help="converged syntheses timed")
+    parser.add_argument("--seeds", type=int, default=5,
+                        help="converged syntheses timed (0: none, and no pygad)")
     parser.add_argument("--runs", type=int, help="batched runs (default 16 quick, 10,000 full)")
     parser.add_argument("--cap", type=float, help="pygad time cap in s (60 quick, 600 full)")
     parser.add_argument("--chunks", type=int,
                         help="calls a round's evaluation is split into (default: "
                              "ga.default_chunks)")
-    parser.add_argument("--tail-rows", type=lambda s: tuple(int(v) for v in s.split(",") if v),
+    parser.add_argument("--tail-rows", type=sizes,
                         help="sizes of a round's smaller last call, comma-separated ('': none; "
                              "default: ga.TAIL_ROWS)")
+    parser.add_argument("--baseline-tail-rows", type=sizes,
+                        help="the batched runs (and those to convergence) again with these "
+                             "tail sizes, in the same process, for the ratio ('': none; "
+                             "default: skip)")
     parser.add_argument("--to-convergence", action="store_true",
                         help="also run the batched runs to convergence (the paper's stability "
                              "stop; issue 7's target: 10,000 in 10 s on an H100)")
@@ -210,13 +224,18 @@ def main(argv=None) -> dict:
     cap = args.cap or (60.0 if args.quick else 600.0)
     hand = load_hand("lms")
     problem = cylinder_problem(hand)
-    single = converged_synthesis(problem, args.seeds)
-    print(f"synthesize: compile {single['compile_s']:.1f} s, run {single['run_s'] * 1e3:.0f} ms "
-          f"(median of {args.seeds}), fitness {single['median_fitness']:.4g}", flush=True)
-    many = batched_runs(problem, runs, args.chunks, tail_rows=args.tail_rows)
+    payload = {"quick": args.quick, "versions": versions(), "problem": "cylinder, LMS, float32"}
+    rows = []
+    if args.seeds:
+        single = payload["converged_synthesis"] = converged_synthesis(problem, args.seeds)
+        print(f"synthesize: compile {single['compile_s']:.1f} s, run "
+              f"{single['run_s'] * 1e3:.0f} ms (median of {args.seeds}), fitness "
+              f"{single['median_fitness']:.4g}", flush=True)
+        rows.append({"what": "synthesize (converged)", "compile_s": single["compile_s"],
+                     "run_s": single["run_s"], "fitness": single["median_fitness"]})
+    many = payload["batched"] = batched_runs(problem, runs, args.chunks,
+                                             tail_rows=args.tail_rows)
     print(f"synthesize_many: {runs} runs in {many['run_s']:.2f} s", flush=True)
-    payload = {"quick": args.quick, "versions": versions(), "problem": "cylinder, LMS, float32",
-               "converged_synthesis": single, "batched": many}
     batched = [many]
     if args.baseline_chunks and args.baseline_chunks != many["chunks"]:
         base = batched_runs(problem, runs, args.baseline_chunks)
@@ -232,15 +251,23 @@ def main(argv=None) -> dict:
         batched.append(converged)
         print(f"synthesize_many to convergence: {runs} runs in {converged['run_s']:.2f} s",
               flush=True)
+    if args.baseline_tail_rows is not None:
+        for name in ("batched", "batched_to_convergence")[:1 + args.to_convergence]:
+            measured = payload[name]
+            base = batched_runs(problem, runs, args.chunks, converged=name != "batched",
+                                tail_rows=args.baseline_tail_rows)
+            measured["speedup_vs_baseline_tail_rows"] = base["run_s"] / measured["run_s"]
+            payload[f"{name}_baseline_tail_rows"] = base
+            batched.append(base)
+            print(f"{name}, tails {base['tail_rows']}: {runs} runs in {base['run_s']:.2f} s",
+                  flush=True)
     span = lambda b: (f"{b['generations']} gen" if isinstance(b["generations"], int)
                       else b["generations"])
-    rows = [{"what": "synthesize (converged)", "compile_s": single["compile_s"],
-             "run_s": single["run_s"], "fitness": single["median_fitness"]}] + [
-            {"what": f"synthesize_many R={runs}, {span(b)}, chunks={b['chunks']}"
-                     + (f", tails {b['tail_rows']}" if b["chunks"] > 1 and b["tail_rows"] else ""),
-             "compile_s": b["compile_and_first_run_s"], "run_s": b["run_s"],
-             "fitness": b["median_fitness"]} for b in batched]
-    if pygad is not None:
+    rows += [{"what": f"synthesize_many R={runs}, {span(b)}, chunks={b['chunks']}"
+                      + (f", tails {b['tail_rows']}" if b["chunks"] > 1 and b["tail_rows"] else ""),
+              "compile_s": b["compile_and_first_run_s"], "run_s": b["run_s"],
+              "fitness": b["median_fitness"]} for b in batched]
+    if pygad is not None and args.seeds:
         cpu = pygad_time_to_target(hand, problem, single["median_fitness"], cap)
         cpu["ratio"] = cpu["time_s"] / single["run_s"]
         cpu["ratio_is_lower_bound"] = not cpu["reached"]
