@@ -106,14 +106,16 @@ class PlannerConfig:
     window: tracking (and lookahead) steps per compiled scan.
     ga: the GA's configuration: the paper's, capped at 40 generations (the paper reports its
       GA stable after about 30; ours, to its stability stop, runs a median 172 on the
-      cylinder, so most regrasp runs end at the cap) and 64 rounds of initial draws. A batch
+      cylinder, so most regrasp runs end at the cap) and 32 rounds of initial draws. A batch
       of runs lasts as long as its slowest run, and most regrasp options find no feasible
-      grasp at all: a run that has found none in 64 rounds (1,536 draws) gives up, and one
-      that found some starts from those (repeated). On the 180° demo, seeds 1-3 (session
-      25, `benchmarks/results/plan-ga-generations-session25-cpu.log`): 100 generations 37.0
-      / 42.4 / 48.8 s, 40 generations 24.8 / 20.1 / 31.6 s, every plan complete with 5-7
-      regrasps either way (one run per option instead of two: one plan of three stopped
-      short).
+      grasp at all: a run that has found none in 32 rounds (768 draws) gives up, and one
+      that found some starts from those (repeated). On the 180° demo (session 25,
+      `benchmarks/results/plan-ga-generations-session25-cpu.log` and
+      `plan-ga-initial-rounds-session25-cpu.log`): seeds 1-3 with 100 generations 37.0 /
+      42.4 / 48.8 s, with 40 generations 24.8 / 20.1 / 31.6 s; then seeds 4-7 and 1,
+      interleaved in one process, 64 initial rounds 26.2 / 18.5 / 24.5 / 26.1 / 23.7 s
+      against 32 rounds 15.3 / 13.8 / 15.3 / 17.6 / 18.1 s; every plan complete with 5-7
+      regrasps (one run per option instead of two: one plan of three stopped short).
     """
 
     regrasp_runs: int = 2
@@ -132,7 +134,7 @@ class PlannerConfig:
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=40,
-                                                            max_init_retries=63)
+                                                            max_init_retries=31)
     )
 
     def __post_init__(self):
