@@ -69,8 +69,6 @@ from jaxgrasp.plan import (
 from jaxgrasp.problem import at_pose
 
 _log = logging.getLogger(__name__)
-#: How a plan's failure starts when its initial grasp is infeasible.
-NO_INITIAL_GRASP = "no feasible initial grasp"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -622,15 +620,12 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
     return _attempts(hand, problems, tasks, keys, config, initial)
 
 
-def _no_initial_grasp(plan: Plan) -> bool:
-    return (plan.summary.failure or "").startswith(NO_INITIAL_GRASP)
-
-
 def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
     """The plans of `_plan` (driven together), those that stop short planned again with the
     next key, up to `config.attempts` in all (`PlannerConfig.attempts`), but for a plan given
     an infeasible initial grasp (another key gives the same)."""
     best, spent, made = [None] * len(problems), [0.0] * len(problems), [0] * len(problems)
+    given_infeasible = [i is not None and not bool(i.evaluation.feasible) for i in initial]
     todo = range(len(problems))
     rank = lambda plan: (plan.summary.completed, plan.summary.amplitude_reached)  # noqa: E731
     for attempt in range(config.attempts):
@@ -647,8 +642,7 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
             spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
             if best[i] is None or rank(p) > rank(best[i]):
                 best[i] = p
-        todo = [i for i in todo if not best[i].summary.completed
-                and not (initial[i] is not None and _no_initial_grasp(best[i]))]
+        todo = [i for i in todo if not (best[i].summary.completed or given_infeasible[i])]
         if not todo:
             break
     return [dataclasses.replace(p, summary=dataclasses.replace(p.summary, planning_time_s=s,
@@ -703,7 +697,7 @@ def _plan(hand, problem, task, key, config, initial):
            else (yield from _initial_grasp(problem, sub, config, first_window)))
     ev0 = syn.evaluation
     if not bool(ev0.feasible):
-        failure = f"{NO_INITIAL_GRASP}: " + ", ".join(fitness.reason_names(int(ev0.reasons)))
+        failure = "no feasible initial grasp: " + ", ".join(fitness.reason_names(int(ev0.reasons)))
         return _finish(hand, problem, task, builder, limits, regrasps, start, failure)
     _log.info("%6.0f s  initial grasp, fitness %.4f", time.perf_counter() - start,
               float(ev0.fitness))

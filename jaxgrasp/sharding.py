@@ -130,8 +130,6 @@ def masked(fn: BatchedFn, batch: Any, mask: jax.Array, *params: Any, call_size: 
         return jax.lax.fori_loop(0, n_calls, call, out)
 
     sizes = sorted({size for size in tail_sizes if size < call_size}, reverse=True)
-    if not sizes:
-        return calls(call_size, 0, (count + call_size - 1) // call_size, fill)
     full, left = count // call_size, count % call_size
     bounds = [call_size, *sizes, 0]  # a tail of `size` holds (next smaller size, size] rows
     out = calls(call_size, 0, full + (left > bounds[1]), fill)

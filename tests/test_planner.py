@@ -94,7 +94,7 @@ def test_a_plan_that_stops_short_is_planned_again_with_another_key(
     given = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 10),
                          jax.random.key(0), config, initial=infeasible)
     s = given.summary  # another key gives the same infeasible grasp: planned once
-    assert s.attempts == 1 and s.failure.startswith(gaiting.NO_INITIAL_GRASP)
+    assert s.attempts == 1 and s.failure.startswith("no feasible initial grasp")
 
 
 def test_plan_progresses(rotation_plan):
