@@ -13,6 +13,8 @@ from pathlib import Path
 
 import jax
 
+from jaxgrasp import backend
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
@@ -36,12 +38,13 @@ def environment() -> dict:
 
 
 def time_jitted(fn: Callable, *args, repeats: int = 5) -> dict:
-    """Compile ``jax.jit(fn)`` for ``args`` (timed apart), then the median of ``repeats`` runs.
+    """Compile ``backend.jit(fn)`` (the library's compiler options) for ``args`` (timed
+    apart), then the median of ``repeats`` runs.
 
     Returns ``{"compile_s", "run_s", "runs_s", "out"}`` (``out``: the result, so that callers
     need not compile again to check it); results are blocked on before the clock stops.
     """
-    jitted = jax.jit(fn)
+    jitted = backend.jit(fn)
     start = time.perf_counter()
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - start

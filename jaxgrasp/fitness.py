@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import backend, closure, collision, forces, hand, ik, objects
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import closure, collision, forces, hand, ik, objects
 
 #: Reason bits of an infeasible grasp, in the order of `REASONS`.
 REASONS = (
@@ -357,7 +357,7 @@ def decode(problem, chromosome: jnp.ndarray) -> chrom.Contacts:
                           contacts.hit | kept)
 
 
-@jax.jit
+@backend.jit
 def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     """Decode one chromosome (Shape (7,)) and evaluate it with the problem's fingers.
 
@@ -368,7 +368,7 @@ def evaluate_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     return finish_one(problem, screen_one(problem, chromosome))
 
 
-@jax.jit
+@backend.jit
 def screen_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     """The checks of `evaluate_one` before the force QP (decoding, rays, IK, joint limits,
     collisions, forbidden regions, force closure): an `Evaluation` whose reasons are theirs,
@@ -382,7 +382,7 @@ def screen_one(problem, chromosome: jnp.ndarray) -> Evaluation:
     return ev._replace(reasons=ev.reasons | extra)
 
 
-@jax.jit
+@backend.jit
 def finish_one(problem, screened: Evaluation) -> Evaluation:
     """`evaluate_one` of a `screen_one` result: the force QP, T1, T2, T3, the gait's holds, the
     lookahead's reach and the fitness."""
@@ -402,7 +402,7 @@ def finish_one(problem, screened: Evaluation) -> Evaluation:
 
 
 #: One compiled `jit(vmap(evaluate_one))` per batch shape: use it directly for large fixed N.
-evaluate_batch = jax.jit(jax.vmap(evaluate_one, in_axes=(None, 0)))
+evaluate_batch = backend.jit(jax.vmap(evaluate_one, in_axes=(None, 0)))
 #: `evaluate` pads host batches to a multiple of this, so one compiled kernel serves every N.
 CHUNK = 256
 

@@ -51,8 +51,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import backend, fitness, ga, ik, objects, records, synthesis
 from jaxgrasp import chromosome as chrom
-from jaxgrasp import fitness, ga, ik, objects, records, synthesis
 from jaxgrasp.errors import ParameterError
 from jaxgrasp.geometry import axis_angle_quat, quat_mul, quat_to_mat
 from jaxgrasp.hand import finger_tip
@@ -194,7 +194,7 @@ def _track(problem, fingers, contacts, q0, pos, quat):
     return jax.lax.scan(step, q0, (pos, quat))[1]
 
 
-track = jax.jit(_track)
+track = backend.jit(_track)
 
 
 def _track_holding(problem, q_rest, fingers, contacts, q0, pos, quat):
@@ -203,7 +203,7 @@ def _track_holding(problem, q_rest, fingers, contacts, q0, pos, quat):
 
 #: Track many candidate grasps at once: the others' postures q_rest (K, F, J), fingers (K, 3),
 #: contacts (K, ...), q0 (K, 3, J).
-track_many = jax.jit(jax.vmap(_track_holding, in_axes=(None, 0, 0, 0, 0, None, None)))
+track_many = backend.jit(jax.vmap(_track_holding, in_axes=(None, 0, 0, 0, 0, None, None)))
 
 
 def first_violation(feasible: np.ndarray) -> int:
@@ -482,7 +482,7 @@ def _sequence(problem, lift, n_samples, state, new_fingers, movers, new_points, 
     return ok, worst, records, q_full
 
 
-@partial(jax.jit, static_argnames=("lift", "n_samples"))
+@partial(backend.jit, static_argnames=("lift", "n_samples"))
 def search_gaits(problem, state, new_fingers, movers, new_points, new_normals, lift, n_samples):
     """Every candidate's gaiting sequence (K) at once.
 
@@ -508,7 +508,7 @@ class _Grasp:
 
 
 #: The contacts of candidates (K, 7), each with its own problem's kept roles (K, ...).
-_decode_candidates = jax.jit(jax.vmap(fitness.decode))
+_decode_candidates = backend.jit(jax.vmap(fitness.decode))
 
 
 class _Builder:

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import backend
 from jaxgrasp.geometry import safe_norm
 from jaxgrasp.hand import (
     FingerChains,
@@ -182,7 +183,7 @@ def _pick(best, values):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "restarts", "mid_seed"))
+@functools.partial(backend.jit, static_argnames=("iterations", "restarts", "mid_seed"))
 def finger_ik(
     kin: FingerChains,
     finger,

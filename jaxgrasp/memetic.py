@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxgrasp import fitness, ga, synthesis
+from jaxgrasp import backend, fitness, ga, synthesis
 from jaxgrasp.errors import ParameterError
 
 CostGradFn = Callable[[jax.Array], tuple[jax.Array, jax.Array, jax.Array]]
@@ -200,7 +200,7 @@ def _run(problem, key, config, memetic):
                   problem.gene_lo, problem.gene_hi, synthesis._periodic(), config, memetic)
 
 
-@partial(jax.jit, static_argnames=("config", "memetic", "batched_problem"))
+@partial(backend.jit, static_argnames=("config", "memetic", "batched_problem"))
 def _run_many(problem, keys, config, memetic, batched_problem):
     axes = 0 if batched_problem else None
     return jax.vmap(_run, in_axes=(axes, 0, None, None))(problem, keys, config, memetic)

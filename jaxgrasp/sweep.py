@@ -45,6 +45,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxgrasp import backend
 from jaxgrasp.errors import ParameterError
 from jaxgrasp.records import atomic_write
 from jaxgrasp.sharding import sharded_map
@@ -399,7 +400,7 @@ def run_cli(args) -> int:
     return 0
 
 
-@jax.jit
+@backend.jit
 def _demo_points(params: dict, keys: jax.Array) -> dict:
     def one(point, key):
         noise = jax.random.normal(key, dtype=jax.numpy.result_type(float))
@@ -433,7 +434,7 @@ def _ga_fields() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(GAConfig))
 
 
-@partial(jax.jit, static_argnames="config")
+@partial(backend.jit, static_argnames="config")
 def _synth_points(problems, keys: jax.Array, config) -> dict:
     """R syntheses, one per (problem, key) row, sharded over the local devices."""
     from jaxgrasp import synthesis

@@ -78,14 +78,14 @@ def _periodic():
     return jnp.asarray(chrom.PERIODIC)
 
 
-@partial(jax.jit, static_argnames="config")
+@partial(backend.jit, static_argnames="config")
 def init_state(problem, key: jax.Array, config: ga.GAConfig) -> ga.GAState:
     """The GA's state before its first round for `problem` (`advance` draws the initial
     population)."""
     return ga.init(key, problem.gene_lo, problem.gene_hi, _periodic(), config)
 
 
-@partial(jax.jit, static_argnames=("config", "n_generations"))
+@partial(backend.jit, static_argnames=("config", "n_generations"))
 def advance(problem, state: ga.GAState, config: ga.GAConfig, n_generations: int) -> ga.GAState:
     """Run up to `n_generations` more generations (drive a progress bar from Python)."""
     return ga.run(
@@ -145,7 +145,7 @@ def _run(problem, key, config) -> ga.GAResult:
     return ga.result(advance(problem, init_state(problem, key, config), config, None))
 
 
-_run_jit = jax.jit(_run, static_argnames="config")
+_run_jit = backend.jit(_run, static_argnames="config")
 
 
 def synthesize(problem, key: jax.Array, config: ga.GAConfig | None = None) -> Synthesis:
@@ -153,7 +153,7 @@ def synthesize(problem, key: jax.Array, config: ga.GAConfig | None = None) -> Sy
     return _result(_run_jit(problem, key, config or ga.GAConfig.paper()), problem)
 
 
-@partial(jax.jit, static_argnames=("config", "batched_problem", "chunks", "tail_rows"))
+@partial(backend.jit, static_argnames=("config", "batched_problem", "chunks", "tail_rows"))
 def _run_many(problem, keys, config, batched_problem, chunks, tail_rows):
     return ga.evolve_many(keys, population_fitness, problem, _sample, problem.gene_lo,
                           problem.gene_hi, _periodic(), config,
@@ -162,9 +162,9 @@ def _run_many(problem, keys, config, batched_problem, chunks, tail_rows):
                           tail_rows=tail_rows)
 
 
-_evaluate_all_runs = jax.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
+_evaluate_all_runs = backend.jit(jax.vmap(jax.vmap(fitness.evaluate_one, in_axes=(None, 0))))
 #: Full evaluations of rows x (M, 7), row i by its own problem (batched (M, ...)).
-_evaluate_rows = jax.jit(jax.vmap(fitness.evaluate_one))
+_evaluate_rows = backend.jit(jax.vmap(fitness.evaluate_one))
 
 
 def evaluate_runs(problem, runs: jnp.ndarray) -> fitness.Evaluation:
