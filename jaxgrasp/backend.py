@@ -20,8 +20,10 @@ from jax._src import core as _jax_core
 #: XLA's GPU command buffers (CUDA graphs): its default kinds plus ``WHILE`` and
 #: ``CONDITIONAL``, so that a loop's steps (the GA's rounds, the force QP's active-set steps)
 #: run as one graph on the device, the loop test read there, instead of a host launch and a
-#: device-to-host copy a step. Measured on an H100, 10,000 paper-GA runs to convergence:
-#: 17.14 s with these against 20.04 s without (`benchmarks/README.md`). Ignored by a CPU.
+#: device-to-host copy a step. Measured on an H100, 10,000 paper-GA runs, one process against
+#: a plain ``jax.jit`` of the same function (`benchmarks/results/gpu-session26.log`): 100
+#: generations 8.14 s against 9.91 s, to convergence 17.26 s against 18.36 s; the evaluator
+#: alone (1e5 and 1e6 rows) within 5 %. Ignored by a CPU.
 COMMAND_BUFFERS = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
 
 

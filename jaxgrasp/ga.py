@@ -788,11 +788,11 @@ MAX_CALLS = 4
 #: fixed part and one that grows with its rows (the paper's GA on an H200: 1.9 ms a round of
 #: 100 runs, 2,400 rows; 12.5 ms a round on average for 10,000 runs to convergence, in calls of
 #: 120,000 rows), so the rows left after the full calls (all rows of the slow runs' last
-#: rounds) go into one call of 10,000 when they fit. Measured on H200s, 10,000 runs x 100
-#: generations: 10.84 s (counted rows, this tail) against 13.34 s with every row evaluated,
-#: one process; the tail against none not timed (the runs were cut by their time limits); a
-#: ladder of 30,000 / 7,500 / 2,000 took 13.41 s on another H200 (not adopted; unexplained).
-#: A CPU's call time grows with its rows from a few rows on (no tail).
+#: rounds) go into one call of 10,000 when they fit. Measured on an H100, 10,000 runs, one
+#: process (session 26): 100 generations 10.62 s against 12.96 s without the tail, to
+#: convergence 20.04 s against 27.73 s; a ladder of 30,000 / 7,500 / 2,000 took 13.41 s
+#: against one tail's 10.84 s on H200s (not adopted; unexplained). A CPU's call time grows
+#: with its rows from a few rows on (no tail).
 TAIL_ROWS = {"cpu": (), "gpu": (10_000,)}
 
 
