@@ -709,7 +709,7 @@ def evolve_many(
     as they fill, the last one of the smallest of ``tail_rows`` that holds those left, so the slow
     runs' last rounds and the mutation rounds cost a fraction of a round of all rows (rounds
     per run vary: 214 to 387 for 100 generations of the paper's GA on the cylinder, 10,000
-    runs; 64 to 476 in the planner's batches). ``chunks = 1``
+    runs; 64 to 476 in the planner's batches of 64 initial rounds). ``chunks = 1``
     evaluates every row of every run at every round (one call of R x ``n_children`` rows).
     ``evaluations`` counts a run's rounds' rows, as `evolve` does. A run's floats may differ
     by rounding from the run alone and with ``chunks`` (XLA compiles the fitness call of
