@@ -34,34 +34,53 @@ def on_gpu() -> bool:
 
 def compiler_options() -> dict[str, str]:
     """The library's XLA options: `COMMAND_BUFFERS`, unless ``XLA_FLAGS`` sets
-    ``--xla_gpu_enable_command_buffer`` (the user's choice is kept)."""
-    if "xla_gpu_enable_command_buffer" in os.environ.get("XLA_FLAGS", ""):
+    ``--xla_gpu_enable_command_buffer`` (the user's choice is kept) or this JAX cannot tell a
+    top-level call from a nested one (then none)."""
+    if _trace_state_clean is None or "xla_gpu_enable_command_buffer" in os.environ.get(
+            "XLA_FLAGS", ""):
         return {}
     return {"xla_gpu_enable_command_buffer": COMMAND_BUFFERS}
 
 
-def jit(fun, **kwargs):
-    """``jax.jit(fun, **kwargs)``, called at top level with `compiler_options` (read when
-    ``fun`` is wrapped); inside another trace (a user's ``jit``, ``vmap``, a loop body) as
-    plain ``jax.jit``, since JAX takes compiler options on the outermost ``jit`` only.
-    ``lower``, ``trace`` and ``_cache_size`` are the top-level ``jit``'s."""
-    plain = jax.jit(fun, **kwargs)
-    options = compiler_options()
-    if not options:
-        return plain
-    top = jax.jit(fun, compiler_options=options, **kwargs)
-
-    @functools.wraps(fun)
-    def call(*args, **kw):
-        return (top if _top_level(args, kw) else plain)(*args, **kw)
-
-    call.lower, call.trace, call._cache_size = top.lower, top.trace, top._cache_size
-    return call
+def jit(fun, **kwargs) -> _Jit:
+    """``jax.jit(fun, **kwargs)`` with the library's compiler options at top level (`_Jit`)."""
+    return _Jit(fun, **kwargs)
 
 
-def _top_level(args, kwargs) -> bool:
-    """No trace is active (JAX's own test where it has one, else: no argument is a tracer)."""
-    clean = getattr(_jax_core, "trace_state_clean", None)
-    if clean is not None:
-        return clean()
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
+class _Jit:
+    """``jax.jit(fun, **kwargs)`` that, called at top level, compiles with `compiler_options`
+    (read at the first such call) and, inside another trace (a user's ``jit``, ``vmap``,
+    ``grad``, a loop body), is a plain ``jax.jit``: JAX takes compiler options on the outermost
+    ``jit`` only, so a user who wraps a library call in a ``jit`` of their own passes
+    `compiler_options` to it for the command buffers. Other attributes (``lower``,
+    ``trace``, ``eval_shape``, ``_cache_size``, ...) are the top-level ``jit``'s."""
+
+    def __init__(self, fun, **kwargs):
+        functools.update_wrapper(self, fun)
+        self._fun, self._kwargs = fun, kwargs
+        self._plain, self._top_jit = jax.jit(fun, **kwargs), None
+
+    def _top(self):
+        if self._top_jit is None:
+            options = compiler_options()
+            self._top_jit = (jax.jit(self._fun, compiler_options=options, **self._kwargs)
+                             if options else self._plain)
+        return self._top_jit
+
+    def __call__(self, *args, **kwargs):
+        top_level = _trace_state_clean is not None and _trace_state_clean()
+        return (self._top() if top_level else self._plain)(*args, **kwargs)
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name in ("_fun", "_kwargs", "_plain", "_top_jit"):
+            raise AttributeError(name)  # not set yet (e.g. while copying): no recursion
+        return getattr(self._top(), name)
+
+    def clear_cache(self):
+        """Clear both compiled caches (top-level and nested)."""
+        self._plain.clear_cache()
+        self._top().clear_cache()
+
+
+#: JAX's test that no trace is active (private; None where this JAX lacks it).
+_trace_state_clean = getattr(_jax_core, "trace_state_clean", None)
