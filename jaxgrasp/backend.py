@@ -34,10 +34,8 @@ def on_gpu() -> bool:
 
 def compiler_options() -> dict[str, str]:
     """The library's XLA options: `COMMAND_BUFFERS`, unless ``XLA_FLAGS`` sets
-    ``--xla_gpu_enable_command_buffer`` (the user's choice is kept) or this JAX cannot tell a
-    top-level call from a nested one (then none)."""
-    if _trace_state_clean is None or "xla_gpu_enable_command_buffer" in os.environ.get(
-            "XLA_FLAGS", ""):
+    ``--xla_gpu_enable_command_buffer`` (the user's choice is kept)."""
+    if "xla_gpu_enable_command_buffer" in os.environ.get("XLA_FLAGS", ""):
         return {}
     return {"xla_gpu_enable_command_buffer": COMMAND_BUFFERS}
 
@@ -68,8 +66,7 @@ class _Jit:
         return self._top_jit
 
     def __call__(self, *args, **kwargs):
-        top_level = _trace_state_clean is not None and _trace_state_clean()
-        return (self._top() if top_level else self._plain)(*args, **kwargs)
+        return (self._top() if _top_level() else self._plain)(*args, **kwargs)
 
     def __getattr__(self, name):
         if name.startswith("__") or name in ("_fun", "_kwargs", "_plain", "_top_jit"):
@@ -79,8 +76,9 @@ class _Jit:
     def clear_cache(self):
         """Clear both compiled caches (top-level and nested)."""
         self._plain.clear_cache()
-        self._top().clear_cache()
+        if self._top_jit is not None:  # not made before a first top-level call
+            self._top_jit.clear_cache()
 
 
-#: JAX's test that no trace is active (private; None where this JAX lacks it).
-_trace_state_clean = getattr(_jax_core, "trace_state_clean", None)
+#: JAX's test that no trace is active (private; where this JAX lacks it every call is plain).
+_top_level = getattr(_jax_core, "trace_state_clean", lambda: False)
