@@ -113,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attempts", type=int,
                    help="plans made from the start, each with another key, while they stop "
                         "short (default: PlannerConfig's, 2)")
+    p.add_argument("--reassign", action=argparse.BooleanOptionalAction, default=None,
+                   help="when every attempt stops short, plan once more with each other finger "
+                        "assignment, the thumb at P1 (default: on, off with --fingers)")
     p.add_argument("--out", default="out", help="output folder (plan.json, plan.png, plan.gif)")
     p.add_argument("--no-figures", action="store_true", help="write plan.json only")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

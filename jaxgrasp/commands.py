@@ -172,7 +172,8 @@ def planner_config(args):
     """The `PlannerConfig` of `jaxgrasp plan`'s options (validated)."""
     from jaxgrasp import gaiting
 
-    config = gaiting.PlannerConfig(lookahead=args.lookahead)
+    reassign = args.reassign if args.reassign is not None else not args.fingers
+    config = gaiting.PlannerConfig(lookahead=args.lookahead, reassign=reassign)
     for name in ("max_retreats", "attempts"):
         if getattr(args, name) is not None:
             config = dataclasses.replace(config, **{name: getattr(args, name)})

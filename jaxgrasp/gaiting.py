@@ -66,7 +66,7 @@ from jaxgrasp.plan import (
     format_amplitude,
     make_summary,
 )
-from jaxgrasp.problem import at_pose
+from jaxgrasp.problem import at_pose, other_assignments, with_fingers
 
 _log = logging.getLogger(__name__)
 
@@ -98,6 +98,10 @@ class PlannerConfig:
       chosen at one regrasp may lead to a limit with no feasible regrasp, where another key's
       does not (the Allegro's 90° of the Ø 30 mm cylinder: seed 0 stops at 74°, seed 1
       completes).
+    reassign: when every attempt stops short, plan once more with each other finger
+      assignment, the thumb kept at P1 (`problem.other_assignments`; the Allegro's default,
+      thumb, ff and rf with mf free, stops at 58° of the Ø 30 mm cylinder's rotation, where
+      thumb, mf and rf complete); not when an initial grasp is given (it fixes the fingers).
     min_closure_margin: the least force-closure margin of every holding grasp (tracked,
       synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
       of force closure hold in theory only.
@@ -129,6 +133,7 @@ class PlannerConfig:
     retreat_steps: int = 4
     max_retreats: int = 6
     attempts: int = 2
+    reassign: bool = True
     window: int = 32
     ga: ga.GAConfig = dataclasses.field(
         default_factory=lambda: ga.GAConfig.paper().replace(max_generations=40,
@@ -621,30 +626,43 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
 
 
 def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
-    """The plans of `_plan` (driven together), those that stop short planned again with the
-    next key, up to `config.attempts` in all (`PlannerConfig.attempts`), but for a plan given
-    an infeasible initial grasp (another key gives the same)."""
+    """The plans of `_plan` (driven together); those that stop short are planned again from
+    the start: with the next key, up to `config.attempts` plans, then (`config.reassign`, no
+    initial grasp given) once with each other finger assignment (`other_assignments`); a
+    plan given an infeasible initial grasp is made once (another key gives the same)."""
     best, spent, made = [None] * len(problems), [0.0] * len(problems), [0] * len(problems)
     given_infeasible = [i is not None and not bool(i.evaluation.feasible) for i in initial]
-    todo = range(len(problems))
+    others = [other_assignments(hand, np.asarray(p.fingers))
+              if config.reassign and init is None else []
+              for p, init in zip(problems, initial, strict=True)]
     rank = lambda plan: (plan.summary.completed, plan.summary.amplitude_reached)  # noqa: E731
-    for attempt in range(config.attempts):
-        if attempt:
-            for i in todo:
-                _log.info("plan %d stopped at %s: planning again from the start (attempt %d)",
-                          i, format_amplitude(best[i].summary.amplitude_reached, tasks[i].unit),
-                          attempt + 1)
-        run_keys = [keys[i] if attempt == 0 else jax.random.fold_in(keys[i], attempt)
-                    for i in todo]
-        plans = _drive([_plan(hand, problems[i], tasks[i], k, config, initial[i])
-                        for i, k in zip(todo, run_keys, strict=True)], config)
+    names = lambda fingers: ", ".join(hand.finger_names[int(f)] for f in fingers)  # noqa: E731
+
+    def attempt_of(i, attempt):
+        """(problem, key) of plan i's attempt (0: the first)."""
+        key = keys[i] if attempt == 0 else jax.random.fold_in(keys[i], attempt)
+        if attempt < config.attempts:
+            return problems[i], key
+        return with_fingers(problems[i], hand, others[i][attempt - config.attempts]), key
+
+    todo = list(range(len(problems)))
+    for attempt in range(config.attempts + max(map(len, others))):
+        todo = [i for i in todo if attempt < config.attempts + len(others[i])]
+        if not todo:
+            break
+        tries = {i: attempt_of(i, attempt) for i in todo}
+        for i in todo if attempt else ():
+            _log.info("plan %d stopped at %s: planning again from the start (attempt %d, "
+                      "fingers %s)", i, format_amplitude(best[i].summary.amplitude_reached,
+                                                         tasks[i].unit),
+                      attempt + 1, names(tries[i][0].fingers))
+        plans = _drive([_plan(hand, problem, tasks[i], key, config, initial[i])
+                        for i, (problem, key) in tries.items()], config)
         for i, p in zip(todo, plans, strict=True):
             spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
             if best[i] is None or rank(p) > rank(best[i]):
                 best[i] = p
         todo = [i for i in todo if not (best[i].summary.completed or given_infeasible[i])]
-        if not todo:
-            break
     return [dataclasses.replace(p, summary=dataclasses.replace(p.summary, planning_time_s=s,
                                                                attempts=a))
             for p, s, a in zip(best, spent, made, strict=True)]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from itertools import combinations
 
 import jax
 import jax.numpy as jnp
@@ -241,6 +242,30 @@ def nominal_angles(problem: GraspProblem) -> np.ndarray:
     fit = np.where(np.asarray(ev.feasible), np.asarray(ev.fitness), np.inf)
     best = np.lexsort((residual, fit, failed))[0]
     return angles[best]
+
+
+def with_fingers(problem: GraspProblem, hand, fingers: Sequence[str | int]) -> GraspProblem:
+    """`problem` with `fingers` at (P1, P2, P3) (`resolve_fingers`), another finger free, and
+    the nominal grasp-plane angles of that assignment; the normalisation bounds are kept (as
+    given or estimated for the first assignment)."""
+    idx, free = resolve_fingers(hand, fingers)
+    reassigned = problem.replace(fingers=jnp.asarray(idx),
+                                 free_finger=jnp.asarray(free, dtype=jnp.int32))
+    unit = reassigned.replace(t_lo=jnp.zeros_like(problem.t_lo),
+                              t_hi=jnp.ones_like(problem.t_hi))  # as `make_problem` scans
+    return reassigned.replace(nominal_angles=jnp.asarray(nominal_angles(unit),
+                                                         problem.nominal_angles.dtype))
+
+
+def other_assignments(hand, fingers: Sequence[int]) -> list[np.ndarray]:
+    """The finger assignments with the thumb at P1 whose grasping fingers are not those of
+    `fingers` (indices at P1, P2, P3): each pair of the other fingers at P2, P3 (in the hand's
+    order), the last pair first (on a four-finger hand: each finger free in turn, the first
+    first). A list of (3,) index arrays."""
+    others = [i for i in range(len(hand.finger_names)) if i != hand.thumb_index]
+    given = {int(f) for f in fingers}
+    chosen = ([hand.thumb_index, *pair] for pair in reversed(list(combinations(others, 2))))
+    return [np.asarray(c, dtype=np.int32) for c in chosen if set(c) != given]
 
 
 def at_pose(problem: GraspProblem, pos: jnp.ndarray, quat: jnp.ndarray) -> GraspProblem:

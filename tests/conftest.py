@@ -85,11 +85,11 @@ def cylinder_problem(lms, cylinder):
 @pytest.fixture(scope="session")
 def small_planner():
     """The planner of the plan tests: a tiny GA (one run per regrasp option, 4 generations of
-    8), no lookahead, one regrasp at most, one attempt; one compiled GA batch for every plan of
-    a worker."""
+    8), no lookahead, one regrasp at most, one attempt and no other finger assignment; one
+    compiled GA batch for every plan of a worker."""
     from jaxgrasp import gaiting
     from jaxgrasp.ga import GAConfig
 
     tiny = GAConfig(pop_size=8, n_parents=4, n_elite=2, max_generations=4, stable_generations=0)
     return gaiting.PlannerConfig(regrasp_runs=1, candidates=4, max_regrasps=1, lookahead=False,
-                                 attempts=1, ga=tiny)
+                                 attempts=1, reassign=False, ga=tiny)

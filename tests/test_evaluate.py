@@ -272,3 +272,22 @@ def test_the_nominal_grasp_plane_stays_with_the_hand(cylinder_problem):
 
     start, kept, turned = (feasible_share(q) for q in (p, moved, turned_along))
     assert start > 0.02 and kept > 0.5 * start and turned < 0.25 * start, (start, kept, turned)
+
+
+def test_another_finger_assignment_is_the_problem_built_for_it(lms, cylinder, cylinder_problem):
+    """`with_fingers` gives the problem `make_problem` builds for those fingers (its nominal
+    grasp plane scanned again) but for the normalisation bounds, which it keeps;
+    `other_assignments` lists the two others with the thumb at P1, each finger free in turn."""
+    import chex
+
+    from jaxgrasp.problem import other_assignments, with_fingers
+
+    names = ("thumb", "middle", "ring")
+    bounds = (np.asarray(cylinder_problem.t_lo), np.asarray(cylinder_problem.t_hi))
+    built = make_problem(lms, cylinder, fingers=names, t_bounds=bounds)
+    reassigned = with_fingers(cylinder_problem, lms, names)
+    chex.assert_trees_all_close(reassigned, built)
+    assert not np.allclose(reassigned.nominal_angles, cylinder_problem.nominal_angles)
+    index = {name: i for i, name in enumerate(lms.finger_names)}
+    expected = [[index[n] for n in f] for f in (names, ("thumb", "index", "middle"))]
+    assert [a.tolist() for a in other_assignments(lms, cylinder_problem.fingers)] == expected

@@ -198,6 +198,9 @@ def test_plan_command_max_retreats_reaches_the_planner_and_is_checked_first(caps
     config = commands.planner_config(parse("--max-retreats", "2", "--no-lookahead",
                                            "--attempts", "3"))
     assert config.max_retreats == 2 and not config.lookahead and config.attempts == 3
+    assert config.reassign and not commands.planner_config(parse("--fingers", "th,mf,rf")).reassign
+    assert commands.planner_config(parse("--fingers", "th,mf,rf", "--reassign")).reassign
+    assert not commands.planner_config(parse("--no-reassign")).reassign
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:  # rejected before any hand is loaded: a missing hand file is never opened
         assert cli.main(["plan", "--hand", "/nonexistent.xml", "--max-retreats", "-1"]) == 2

@@ -67,25 +67,31 @@ def test_no_regrasp_at_a_limit_retreats_along_the_track(lms, cylinder_problem, s
 def test_a_plan_that_stops_short_is_planned_again_with_another_key(
         lms, cylinder_problem, small_planner, monkeypatch):
     """`PlannerConfig.attempts`: with every regrasp failing, each of 3 attempts plans from the
-    start on its own key (`fold_in(key, a)`), the furthest is kept and the summary counts
-    them, the time summed; a plan that completes is made once, and so is one given an
-    infeasible initial grasp."""
-    keys = []
+    start on its own key (`fold_in(key, a)`), then (`reassign`) one with each other finger
+    assignment, the thumb at P1; the furthest is kept and the summary counts them, the time
+    summed; a plan that completes is made once, and so is one given an infeasible initial
+    grasp."""
+    keys, fingers = [], []
 
     def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
         keys.append(np.asarray(jax.random.key_data(key)))
+        fingers.append((*np.asarray(problem.fingers).tolist(), int(problem.free_finger)))
         return "none (test)"
         yield
 
     monkeypatch.setattr(gaiting, "_regrasp", no_regrasp)
-    config = dataclasses.replace(small_planner, attempts=3, max_retreats=0)
+    config = dataclasses.replace(small_planner, attempts=3, max_retreats=0, reassign=True)
     plan = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 120),
                         jax.random.key(0), config)
     s = plan.summary
-    assert s.attempts == 3 and not s.completed and "none (test)" in s.failure
-    assert len(keys) == 3 and len({k.tobytes() for k in keys}) == 3  # one regrasp try each
-    assert Plan.from_json(plan.to_json()).summary.attempts == 3
-    assert "3 attempts" in plan.summary_table()
+    assert s.attempts == 5 and not s.completed and "none (test)" in s.failure
+    assert len(keys) == 5 and len({k.tobytes() for k in keys}) == 5  # one regrasp try each
+    index = {name: i for i, name in enumerate(lms.finger_names)}
+    thumb, first, middle, ring = (index[n] for n in ("thumb", "index", "middle", "ring"))
+    assert fingers == [(thumb, first, ring, middle)] * 3 + [
+        (thumb, middle, ring, first), (thumb, first, middle, ring)]
+    assert Plan.from_json(plan.to_json()).summary.attempts == 5
+    assert "5 attempts" in plan.summary_table()
     short = gaiting.plan(lms, cylinder_problem, _rotation(cylinder_problem, 10),
                          jax.random.key(0), config)
     assert short.summary.completed and short.summary.attempts == 1
