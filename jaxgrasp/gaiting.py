@@ -96,12 +96,15 @@ class PlannerConfig:
       is kept, else the one that went furthest; a plan given an infeasible initial grasp is
       made once (its failure is the same on any key). A plan is random (the GA's draws): a grasp
       chosen at one regrasp may lead to a limit with no feasible regrasp, where another key's
-      does not (the Allegro's 90° of the Ø 30 mm cylinder: seed 0 stops at 74°, seed 1
-      completes).
+      does not (the Allegro's 90° of the Ø 30 mm cylinder held by th, mf and rf, session 24:
+      seed 0 stopped at 74°, seed 1 completed).
     reassign: when every attempt stops short, plan once more with each other finger
-      assignment, the thumb kept at P1 (`problem.other_assignments`; the Allegro's default,
-      thumb, ff and rf with mf free, stops at 58° of the Ø 30 mm cylinder's rotation, where
-      thumb, mf and rf complete); not when an initial grasp is given (it fixes the fingers).
+      assignment, the thumb kept at P1 (`problem.other_assignments`, `problem.with_fingers`:
+      the first assignment's normalisation bounds kept); the summary names the fingers of
+      the plan kept. On by default, so a problem's fingers are the first assignment tried:
+      turn it off to keep them (the CLI does with `--fingers`). Never when an initial grasp
+      is given (it fixes the fingers). The Allegro's default (th, ff, rf; mf free) stops at
+      58° of the Ø 30 mm cylinder's 90°, where th, mf and rf complete (session 27).
     min_closure_margin: the least force-closure margin of every holding grasp (tracked,
       synthesised and in the gait; `GraspProblem.min_closure_margin`): grasps at the very edge
       of force closure hold in theory only.
@@ -627,45 +630,49 @@ def plan_many(hand, problems, tasks, keys, config: PlannerConfig | None = None,
 
 def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
     """The plans of `_plan` (driven together); those that stop short are planned again from
-    the start: with the next key, up to `config.attempts` plans, then (`config.reassign`, no
-    initial grasp given) once with each other finger assignment (`other_assignments`); a
-    plan given an infeasible initial grasp is made once (another key gives the same)."""
+    the start as `_schedule` says, the first that completes kept, else the furthest."""
     best, spent, made = [None] * len(problems), [0.0] * len(problems), [0] * len(problems)
-    given_infeasible = [i is not None and not bool(i.evaluation.feasible) for i in initial]
-    others = [other_assignments(hand, np.asarray(p.fingers))
-              if config.reassign and init is None else []
-              for p, init in zip(problems, initial, strict=True)]
+    schedules = [_schedule(hand, *args, config)
+                 for args in zip(problems, keys, initial, strict=True)]
     rank = lambda plan: (plan.summary.completed, plan.summary.amplitude_reached)  # noqa: E731
-    names = lambda fingers: ", ".join(hand.finger_names[int(f)] for f in fingers)  # noqa: E731
-
-    def attempt_of(i, attempt):
-        """(problem, key) of plan i's attempt (0: the first)."""
-        key = keys[i] if attempt == 0 else jax.random.fold_in(keys[i], attempt)
-        if attempt < config.attempts:
-            return problems[i], key
-        return with_fingers(problems[i], hand, others[i][attempt - config.attempts]), key
-
     todo = list(range(len(problems)))
-    for attempt in range(config.attempts + max(map(len, others))):
-        todo = [i for i in todo if attempt < config.attempts + len(others[i])]
+    for attempt in itertools.count():
+        todo = [i for i in todo if attempt < len(schedules[i])]
         if not todo:
             break
-        tries = {i: attempt_of(i, attempt) for i in todo}
-        for i in todo if attempt else ():
-            _log.info("plan %d stopped at %s: planning again from the start (attempt %d, "
-                      "fingers %s)", i, format_amplitude(best[i].summary.amplitude_reached,
-                                                         tasks[i].unit),
-                      attempt + 1, names(tries[i][0].fingers))
+        tries = {}
+        for i in todo:
+            fingers, key = schedules[i][attempt]
+            tries[i] = (problems[i] if fingers is None else
+                        with_fingers(problems[i], hand, fingers), key)
+            if attempt:
+                _log.info("plan %d short of its task (furthest %s): planning again from the "
+                          "start (attempt %d, fingers %s)", i,
+                          format_amplitude(best[i].summary.amplitude_reached, tasks[i].unit),
+                          attempt + 1,
+                          ", ".join(hand.finger_names[int(f)] for f in tries[i][0].fingers))
         plans = _drive([_plan(hand, problem, tasks[i], key, config, initial[i])
                         for i, (problem, key) in tries.items()], config)
         for i, p in zip(todo, plans, strict=True):
             spent[i], made[i] = spent[i] + p.summary.planning_time_s, attempt + 1
             if best[i] is None or rank(p) > rank(best[i]):
                 best[i] = p
-        todo = [i for i in todo if not (best[i].summary.completed or given_infeasible[i])]
+        todo = [i for i in todo if not best[i].summary.completed]
     return [dataclasses.replace(p, summary=dataclasses.replace(p.summary, planning_time_s=s,
                                                                attempts=a))
             for p, s, a in zip(best, spent, made, strict=True)]
+
+
+def _schedule(hand, problem, key, initial, config) -> list[tuple]:
+    """The (fingers, key) of each plan `_attempts` may make for `problem`: `config.attempts`
+    with its own fingers (None), then (`config.reassign`, no initial grasp given) one with
+    each of `other_assignments`; attempt 0 on `key`, attempt a on `fold_in(key, a)`. A plan
+    given an infeasible initial grasp is made once (another key gives the same)."""
+    if initial is not None and not bool(initial.evaluation.feasible):
+        return [(None, key)]
+    others = other_assignments(hand, problem.fingers) if config.reassign and initial is None else []
+    return [(fingers, key if a == 0 else jax.random.fold_in(key, a))
+            for a, fingers in enumerate([None] * config.attempts + others)]
 
 
 def _drive(steps: list, config) -> list:
@@ -1096,7 +1103,8 @@ def _reach(problem, fingers, contacts, q_end, ahead) -> np.ndarray:
 
 def _finish(hand, problem, task, builder, limits, regrasps, start, failure) -> Plan:
     summary = make_summary(task, builder.steps, limits, regrasps,
-                           time.perf_counter() - start, failure)
+                           time.perf_counter() - start, failure,
+                           fingers=[hand.finger_names[int(f)] for f in problem.fingers])
     return Plan(hand=hand.name, object=objects.object_summary(problem.obj),
                 gravity=np.asarray(problem.gravity, float), task=task, summary=summary,
                 steps=tuple(builder.steps), versions=records.versions())

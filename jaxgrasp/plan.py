@@ -386,8 +386,10 @@ class Summary(_Record):
 
     regrasps: grasps synthesised after a limit. gaiting_steps: steps that are not tracking.
     completed: the requested amplitude was reached. failure: why not, else None.
-    attempts: the plans made from the start (`PlannerConfig.attempts`), this one the first
-    that completed or the furthest; `planning_time_s` is theirs in all.
+    attempts: the plans made from the start (`PlannerConfig.attempts`, then one per other
+    finger assignment with `PlannerConfig.reassign`), this one the first that completed or
+    the furthest; `planning_time_s` is theirs in all. fingers: the names of the fingers at
+    (P1, P2, P3) of this plan's first grasp (empty in plans saved before session 27).
     """
 
     amplitude_requested: float
@@ -399,6 +401,7 @@ class Summary(_Record):
     completed: bool
     failure: str | None = None
     attempts: int = 1
+    fingers: tuple = ()
 
     def __post_init__(self):
         set_ = lambda name, value: object.__setattr__(self, name, value)
@@ -411,6 +414,7 @@ class Summary(_Record):
         set_("completed", bool(self.completed))
         set_("failure", None if self.failure is None else str(self.failure))
         set_("attempts", _count(self.attempts, "attempts"))
+        set_("fingers", tuple(str(f) for f in self.fingers))
 
     def to_json(self) -> dict:
         return {
@@ -423,6 +427,7 @@ class Summary(_Record):
             "completed": self.completed,
             "failure": self.failure,
             "attempts": self.attempts,
+            "fingers": list(self.fingers),
         }
 
     @classmethod
@@ -438,6 +443,7 @@ class Summary(_Record):
             completed=d.get("completed", False),
             failure=d.get("failure"),
             attempts=d.get("attempts", 1),
+            fingers=tuple(d.get("fingers", ())),
         )
 
 
@@ -568,6 +574,7 @@ class Plan(_Record):
             f"  regrasps {s.regrasps}, gaiting steps {s.gaiting_steps}, "
             f"planning time {s.planning_time_s:.2f} s"
             + (f" ({s.attempts} attempts from the start)" if s.attempts > 1 else ""),
+            *([f"  fingers at P1, P2, P3: {', '.join(s.fingers)}"] if s.fingers else []),
             f"  limits ({len(s.limits)}):",
         ]
         for lim in s.limits:
@@ -596,7 +603,8 @@ def format_amplitude(value: float, unit: str) -> str:
 
 
 def make_summary(task: Task, steps: Sequence[Step], limits: Sequence[Limit], regrasps: int,
-                 planning_time_s: float, failure: str | None = None) -> Summary:
+                 planning_time_s: float, failure: str | None = None,
+                 fingers: Sequence[str] = ()) -> Summary:
     """The summary of `steps` planned for `task`: reached amplitude and counts from the steps.
 
     Completed means no failure and the last step's amplitude within half a step of the task's.
@@ -611,4 +619,5 @@ def make_summary(task: Task, steps: Sequence[Step], limits: Sequence[Limit], reg
         planning_time_s=planning_time_s,
         completed=failure is None and reached >= task.amplitude - 0.5 * task.step,
         failure=failure,
+        fingers=tuple(fingers),
     )

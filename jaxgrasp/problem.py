@@ -245,9 +245,9 @@ def nominal_angles(problem: GraspProblem) -> np.ndarray:
 
 
 def with_fingers(problem: GraspProblem, hand, fingers: Sequence[str | int]) -> GraspProblem:
-    """`problem` with `fingers` at (P1, P2, P3) (`resolve_fingers`), another finger free, and
-    the nominal grasp-plane angles of that assignment; the normalisation bounds are kept (as
-    given or estimated for the first assignment)."""
+    """`problem` with `fingers` at (P1, P2, P3) and the free finger `resolve_fingers` gives
+    them, and the nominal grasp-plane angles of that assignment; the normalisation bounds are
+    kept (as given or estimated for the first assignment)."""
     idx, free = resolve_fingers(hand, fingers)
     reassigned = problem.replace(fingers=jnp.asarray(idx),
                                  free_finger=jnp.asarray(free, dtype=jnp.int32))

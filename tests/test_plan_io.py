@@ -192,15 +192,20 @@ def test_planner_config_rejects_out_of_range_values(field, value):
     assert "\n" not in str(e.value)
 
 
+def test_plan_command_reassigns_fingers_unless_they_are_given():
+    config = lambda *argv: commands.planner_config(  # noqa: E731
+        cli.build_parser().parse_args(["plan", *argv]))
+    assert config().reassign and not config("--fingers", "th,mf,rf").reassign
+    assert config("--fingers", "th,mf,rf", "--reassign").reassign
+    assert not config("--no-reassign").reassign
+
+
 def test_plan_command_max_retreats_reaches_the_planner_and_is_checked_first(capsys):
     parse = lambda *argv: cli.build_parser().parse_args(["plan", *argv])
     assert commands.planner_config(parse()).max_retreats == PlannerConfig().max_retreats
     config = commands.planner_config(parse("--max-retreats", "2", "--no-lookahead",
                                            "--attempts", "3"))
     assert config.max_retreats == 2 and not config.lookahead and config.attempts == 3
-    assert config.reassign and not commands.planner_config(parse("--fingers", "th,mf,rf")).reassign
-    assert commands.planner_config(parse("--fingers", "th,mf,rf", "--reassign")).reassign
-    assert not commands.planner_config(parse("--no-reassign")).reassign
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:  # rejected before any hand is loaded: a missing hand file is never opened
         assert cli.main(["plan", "--hand", "/nonexistent.xml", "--max-retreats", "-1"]) == 2

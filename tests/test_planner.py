@@ -69,8 +69,8 @@ def test_a_plan_that_stops_short_is_planned_again_with_another_key(
     """`PlannerConfig.attempts`: with every regrasp failing, each of 3 attempts plans from the
     start on its own key (`fold_in(key, a)`), then (`reassign`) one with each other finger
     assignment, the thumb at P1; the furthest is kept and the summary counts them, the time
-    summed; a plan that completes is made once, and so is one given an infeasible initial
-    grasp."""
+    summed; a plan that completes is made once, one given an infeasible initial grasp once,
+    one given a feasible one on its own fingers only; no plan, no plan made."""
     keys, fingers = [], []
 
     def no_regrasp(problem, grasp, free, q_full, home, key, config, ahead, in_place_ok):
@@ -85,7 +85,11 @@ def test_a_plan_that_stops_short_is_planned_again_with_another_key(
                         jax.random.key(0), config)
     s = plan.summary
     assert s.attempts == 5 and not s.completed and "none (test)" in s.failure
-    assert len(keys) == 5 and len({k.tobytes() for k in keys}) == 5  # one regrasp try each
+    first_regrasp = lambda k: jax.random.split(jax.random.split(k)[0])[1]  # as `_plan` splits
+    attempt_keys = [jax.random.key(0)] + [jax.random.fold_in(jax.random.key(0), a)
+                                          for a in range(1, 5)]
+    np.testing.assert_array_equal(keys, [jax.random.key_data(first_regrasp(k))
+                                         for k in attempt_keys])  # one regrasp try each
     index = {name: i for i, name in enumerate(lms.finger_names)}
     thumb, first, middle, ring = (index[n] for n in ("thumb", "index", "middle", "ring"))
     assert fingers == [(thumb, first, ring, middle)] * 3 + [
@@ -101,6 +105,15 @@ def test_a_plan_that_stops_short_is_planned_again_with_another_key(
                          jax.random.key(0), config, initial=infeasible)
     s = given.summary  # another key gives the same infeasible grasp: planned once
     assert s.attempts == 1 and s.failure.startswith("no feasible initial grasp")
+    feasible = gaiting.initial_grasp(cylinder_problem, jax.random.key(1), config)
+    long = _rotation(cylinder_problem, 120)
+    fingers.clear()
+    plans = gaiting.plan_many(lms, [cylinder_problem] * 2, [long] * 2, [jax.random.key(0)] * 2,
+                              config, initial=[None, feasible])
+    assert [p.summary.attempts for p in plans] == [5, 3] and len(fingers) == 8
+    assert fingers.count((thumb, first, ring, middle)) == 6  # 3 attempts each
+    assert plans[1].summary.fingers == ("thumb", "index", "ring")
+    assert gaiting.plan_many(lms, [], [], [], config) == []
 
 
 def test_plan_progresses(rotation_plan):
