@@ -144,14 +144,16 @@ def main(argv=None) -> dict:
             plans.append({"seed": seed, "wall_s": phases["total_s"],
                           "completed": s.completed, "amplitude_reached": s.amplitude_reached,
                           "regrasps": s.regrasps, "gaiting_steps": s.gaiting_steps,
-                          "failure": s.failure, "compile_s": phases["compile_s"],
+                          "failure": s.failure, "attempts": s.attempts,
+                          "fingers": list(s.fingers), "compile_s": phases["compile_s"],
                           "phases": phases})
             split = ", ".join(f"{k} {v['s']:.1f} s ({v['calls']})"
                               for k, v in phases.items()
                               if isinstance(v, dict) and v["s"] > 0.05)
             print(f"{name} seed {seed}: {plans[-1]['wall_s']:.1f} s "
                   f"({phases['compile_s']:.1f} s compiling), "
-                  f"{'completed' if s.completed else s.failure}; {split}", flush=True)
+                  f"{'completed' if s.completed else s.failure} ({s.attempts} attempts, "
+                  f"fingers {', '.join(s.fingers)}); {split}", flush=True)
         warm = [p["wall_s"] for p in plans[1:]]
         run_s = statistics.median(warm)
         rows.append({"task": name, "unit": task.unit, "amplitude": task.amplitude,
