@@ -650,7 +650,7 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
                           "start (attempt %d, fingers %s)", i,
                           format_amplitude(best[i].summary.amplitude_reached, tasks[i].unit),
                           attempt + 1,
-                          ", ".join(hand.finger_names[int(f)] for f in tries[i][0].fingers))
+                          ", ".join(_finger_names(hand, tries[i][0].fingers)))
         plans = _drive([_plan(hand, problem, tasks[i], key, config, initial[i])
                         for i, (problem, key) in tries.items()], config)
         for i, p in zip(todo, plans, strict=True):
@@ -661,6 +661,11 @@ def _attempts(hand, problems, tasks, keys, config, initial) -> list[Plan]:
     return [dataclasses.replace(p, summary=dataclasses.replace(p.summary, planning_time_s=s,
                                                                attempts=a))
             for p, s, a in zip(best, spent, made, strict=True)]
+
+
+def _finger_names(hand, fingers) -> list[str]:
+    """The names of fingers given by index (e.g. a problem's (3,) `fingers`)."""
+    return [hand.finger_names[int(f)] for f in fingers]
 
 
 def _schedule(hand, problem, key, initial, config) -> list[tuple]:
@@ -1104,7 +1109,7 @@ def _reach(problem, fingers, contacts, q_end, ahead) -> np.ndarray:
 def _finish(hand, problem, task, builder, limits, regrasps, start, failure) -> Plan:
     summary = make_summary(task, builder.steps, limits, regrasps,
                            time.perf_counter() - start, failure,
-                           fingers=[hand.finger_names[int(f)] for f in problem.fingers])
+                           fingers=_finger_names(hand, problem.fingers))
     return Plan(hand=hand.name, object=objects.object_summary(problem.obj),
                 gravity=np.asarray(problem.gravity, float), task=task, summary=summary,
                 steps=tuple(builder.steps), versions=records.versions())

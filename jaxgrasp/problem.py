@@ -225,11 +225,13 @@ def nominal_angles(problem: GraspProblem) -> np.ndarray:
     """The grasp-plane angles the hand holds this object best at, from a coarse scan.
 
     Every frame of `orientation_scan` is evaluated with the grasp centre at the object's
-    centre of mass and α = 60°: the feasible one of least fitness wins, else the one with the
-    fewest failed constraints (ties: smallest IK residual). Shape: (3,).
+    centre of mass and α = 60°: the feasible one of least fitness (normalised with T_min = 0,
+    T_max = 1, whatever bounds the problem has) wins, else the one with the fewest failed
+    constraints (ties: smallest IK residual). Shape: (3,).
     """
     from jaxgrasp import fitness
 
+    problem = problem.replace(t_lo=jnp.zeros_like(problem.t_lo), t_hi=jnp.ones_like(problem.t_hi))
     angles = orientation_scan()
     centre = np.asarray(problem.obj.shape.com(), float)
     x = np.concatenate(
@@ -251,9 +253,7 @@ def with_fingers(problem: GraspProblem, hand, fingers: Sequence[str | int]) -> G
     idx, free = resolve_fingers(hand, fingers)
     reassigned = problem.replace(fingers=jnp.asarray(idx),
                                  free_finger=jnp.asarray(free, dtype=jnp.int32))
-    unit = reassigned.replace(t_lo=jnp.zeros_like(problem.t_lo),
-                              t_hi=jnp.ones_like(problem.t_hi))  # as `make_problem` scans
-    return reassigned.replace(nominal_angles=jnp.asarray(nominal_angles(unit),
+    return reassigned.replace(nominal_angles=jnp.asarray(nominal_angles(reassigned),
                                                          problem.nominal_angles.dtype))
 
 
