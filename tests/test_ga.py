@@ -307,6 +307,13 @@ def test_default_calls_by_rows():
     assert [ga.default_chunks(rows) for rows in (96, 192, 480, 1536, 240_000)] == [1, 1, 4, 4, 4]
 
 
+def test_default_calls_on_a_gpu(monkeypatch):
+    monkeypatch.setattr(ga.backend, "on_gpu", lambda: True)
+    assert [ga.default_chunks(rows) for rows in (24_000, 120_000, 240_000, 2_400_000)] == [
+        1, 2, 4, 4]
+    assert ga.default_tail_rows() == (10_000,)
+
+
 def test_same_key_is_bit_identical_other_key_differs():
     params = take(make_params(jax.random.key(8), 1), 0)
     first = evolve_short(jax.random.key(9), params)
