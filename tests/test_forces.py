@@ -28,12 +28,17 @@ GRAD_RTOL = 1e-5  # directional derivatives against central differences (float64
 COUNT = 1200
 WELL_POSED_T1 = 1e4  # N^2; the loads here are below 2 N
 UNTESTED_STATUS_AGREEMENT = 0.998  # of 1,200 grasps (1 of them differed, exact cone, -O0)
-PAD_ROWS = 200  # `solve` pads smaller batches: one compiled `batch_solver` per cone and dtype
+#: Every batch goes through one compiled `batch_solver` per cone and dtype, padded to COUNT rows.
+TESTED = {"untested_steps": 0, "tol": None}  # every step tested (the CPU's default)
 
 
 @functools.cache
 def batch_solver(cone):
-    return jax.jit(jax.vmap(functools.partial(contact_forces, config=ForceConfig(cone=cone))))
+    """``solver(p, n, mu, w_ext, c, config)``: `contact_forces` of a batch, ``config.f_min``
+    per row (every step tested), jitted (one compile per dtype)."""
+    per_row = ForceConfig(cone=cone, f_min=0, **TESTED)
+    return jax.jit(jax.vmap(lambda *a: contact_forces(*a[:-1], config=a[-1]),
+                            in_axes=(0, 0, 0, 0, 0, per_row)))
 
 
 @functools.cache
@@ -62,18 +67,14 @@ def clarabel_results(cone):
 
 
 def solve(cone, dtype, p, n, mu, w_ext, c, f_min=None):
-    """Solutions of a batch of grasps; without ``f_min``, batches of fewer than `PAD_ROWS`
-    grasps are padded with copies of the first (and the padding dropped)."""
-    if f_min is None:
-        args = [np.asarray(a, dtype) for a in (p, n, mu, w_ext, c)]
-        rows = len(args[0])
-        pad = max(PAD_ROWS - rows, 0)
-        sol = batch_solver(cone)(*(np.concatenate([a, np.repeat(a[:1], pad, 0)]) for a in args))
-        return jax.tree.map(lambda x: x[:rows], sol)
-    config = ForceConfig(cone=cone, f_min=jnp.asarray(f_min, dtype))
-    solver = jax.jit(jax.vmap(lambda *a: contact_forces(*a[:-1], config=a[-1]),
-                              in_axes=(0, 0, 0, 0, 0, ForceConfig(cone=cone, f_min=0, tol=None))))
-    return solver(*(np.asarray(a, dtype) for a in (p, n, mu, w_ext, c)), config)
+    """Solutions of a batch of at most COUNT grasps (``f_min`` per grasp, default 0), padded
+    to COUNT rows with copies of the first (the padding dropped)."""
+    f_min = np.zeros(len(p)) if f_min is None else f_min
+    args = [np.asarray(a, dtype) for a in (p, n, mu, w_ext, c, f_min)]
+    rows = len(args[0])
+    args = [np.concatenate([a, np.repeat(a[:1], COUNT - rows, 0)]) for a in args]
+    sol = batch_solver(cone)(*args[:5], ForceConfig(cone=cone, f_min=args[5], **TESTED))
+    return jax.tree.map(lambda x: x[:rows], sol)
 
 
 def check_feasible(forces, p, n, mu, w_ext, c, f_min, cone, facets=8):
@@ -172,8 +173,7 @@ def test_untested_steps_change_no_solution(cone):
     at XLA's default optimisation here, to float32 rounding under the tests' -O0 (another
     program), where an infeasible grasp's last iterate may differ."""
     args = [np.asarray(a, np.float32) for a in random_instances()[:5]]
-    tested = jax.jit(jax.vmap(functools.partial(
-        contact_forces, config=ForceConfig(cone=cone, untested_steps=0))))(*args)
+    tested = solve(cone, np.float32, *args)
     status, t1 = np.asarray(tested.status), np.asarray(tested.t1)
     for untested in (8, 32):
         config = ForceConfig(cone=cone, untested_steps=untested)
@@ -191,7 +191,7 @@ def test_untested_steps_change_no_solution(cone):
 def test_spherical_cap_under_gravity_is_infeasible(cone):
     """Fingers on the top cap can only push down; gravity pulls down too."""
     rng = np.random.default_rng(5)
-    count = PAD_ROWS
+    count = 200
     z = rng.uniform(np.cos(np.pi / 3), 1.0, (count, 3))
     phi = rng.uniform(0, 2 * np.pi, (count, 3))
     rho = np.sqrt(1 - z**2)
