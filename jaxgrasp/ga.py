@@ -778,12 +778,12 @@ def evolve_many(
 
 #: Fewest rows per fitness call of `default_chunks`, by backend: a smaller call costs more in
 #: fixed overhead than the rows it leaves out save. Measured, paper GA, 10,000 runs on the
-#: cylinder (240,000 rows a round; `benchmarks/README.md`): on an H200 (session 28, one
-#: process each line) 100 generations in 4 calls 7.72 s, 2 calls 8.83 / 8.14 s, 8 calls 8.14 s;
-#: to convergence 4 calls 13.48 / 13.67 s, 2 calls 15.70 s, 8 calls 14.41 / 14.80 s (4 and 2
-#: calls bit-identical); this 2-core CPU, 64 runs on the cylinder (1,536 rows): 4 calls 3.37 s,
-#: 2 4.45 s, 1 5.01 s; the planner's batches of 20 runs with their own problems (480 rows): 4
-#: calls 1.6x faster than one in all, 8 calls as 4.
+#: cylinder (240,000 rows a round; `benchmarks/README.md`): on an H200 (session 28, each line
+#: set in one process) 100 generations in 4 calls 7.72 s, 2 calls 8.83 / 8.14 s, 8 calls
+#: 8.14 s; to convergence 4 calls 13.48 / 13.67 s, 2 calls 15.70 s, 8 calls 14.41 / 14.80 s
+#: (4 and 2 calls bit-identical); this 2-core CPU, 64 runs on the cylinder (1,536 rows): 4
+#: calls 3.37 s, 2 4.45 s, 1 5.01 s; the planner's batches of 20 runs with their own problems
+#: (480 rows): 4 calls 1.6x faster than one in all, 8 calls as 4.
 CALL_ROWS = {"cpu": 120, "gpu": 60_000}
 MAX_CALLS = 4
 #: Sizes of `evolve_many`'s smaller last fitness call, by backend. A GPU round's time has a

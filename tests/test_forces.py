@@ -28,15 +28,15 @@ GRAD_RTOL = 1e-5  # directional derivatives against central differences (float64
 COUNT = 1200
 WELL_POSED_T1 = 1e4  # N^2; the loads here are below 2 N
 UNTESTED_STATUS_AGREEMENT = 0.998  # of 1,200 grasps (1 of them differed, exact cone, -O0)
-#: Every batch goes through one compiled `batch_solver` per cone and dtype, padded to COUNT rows.
-TESTED = {"untested_steps": 0, "tol": None}  # every step tested (the CPU's default)
+#: Every batch goes through one compiled `batch_solver` per cone, dtype and untested steps,
+#: padded to COUNT rows.
 
 
 @functools.cache
-def batch_solver(cone):
+def batch_solver(cone, untested_steps):
     """``solver(p, n, mu, w_ext, c, config)``: `contact_forces` of a batch, ``config.f_min``
-    per row (every step tested), jitted (one compile per dtype)."""
-    per_row = ForceConfig(cone=cone, f_min=0, **TESTED)
+    per row, jitted (one compile per dtype)."""
+    per_row = ForceConfig(cone=cone, untested_steps=untested_steps, f_min=0, tol=None)
     return jax.jit(jax.vmap(lambda *a: contact_forces(*a[:-1], config=a[-1]),
                             in_axes=(0, 0, 0, 0, 0, per_row)))
 
@@ -66,14 +66,17 @@ def clarabel_results(cone):
     return np.array([o[0] for o in out]), np.array([o[2] for o in out])
 
 
-def solve(cone, dtype, p, n, mu, w_ext, c, f_min=None):
-    """Solutions of a batch of at most COUNT grasps (``f_min`` per grasp, default 0), padded
-    to COUNT rows with copies of the first (the padding dropped)."""
+def solve(cone, dtype, p, n, mu, w_ext, c, f_min=None, untested_steps=None):
+    """Solutions of a batch of at most COUNT grasps (``f_min`` per grasp, default 0; None
+    untested steps: the backend's default), padded to COUNT rows with copies of the first (the
+    padding dropped)."""
     f_min = np.zeros(len(p)) if f_min is None else f_min
+    untested_steps = ForceConfig().first_test() if untested_steps is None else untested_steps
     args = [np.asarray(a, dtype) for a in (p, n, mu, w_ext, c, f_min)]
     rows = len(args[0])
     args = [np.concatenate([a, np.repeat(a[:1], COUNT - rows, 0)]) for a in args]
-    sol = batch_solver(cone)(*args[:5], ForceConfig(cone=cone, f_min=args[5], **TESTED))
+    config = ForceConfig(cone=cone, untested_steps=untested_steps, f_min=args[5], tol=None)
+    sol = batch_solver(cone, untested_steps)(*args[:5], config)
     return jax.tree.map(lambda x: x[:rows], sol)
 
 
@@ -173,7 +176,7 @@ def test_untested_steps_change_no_solution(cone):
     at XLA's default optimisation here, to float32 rounding under the tests' -O0 (another
     program), where an infeasible grasp's last iterate may differ."""
     args = [np.asarray(a, np.float32) for a in random_instances()[:5]]
-    tested = solve(cone, np.float32, *args)
+    tested = solve(cone, np.float32, *args, untested_steps=0)
     status, t1 = np.asarray(tested.status), np.asarray(tested.t1)
     for untested in (8, 32):
         config = ForceConfig(cone=cone, untested_steps=untested)

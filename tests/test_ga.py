@@ -309,8 +309,8 @@ def test_default_calls_by_rows():
 
 def test_default_calls_on_a_gpu(monkeypatch):
     monkeypatch.setattr(ga.backend, "on_gpu", lambda: True)
-    assert [ga.default_chunks(rows) for rows in (24_000, 120_000, 240_000, 2_400_000)] == [
-        1, 2, 4, 4]
+    rows = (24_000, 120_000, 179_999, 180_000, 240_000, 2_400_000)
+    assert [ga.default_chunks(r) for r in rows] == [1, 2, 2, 3, 4, 4]
     assert ga.default_tail_rows() == (10_000,)
 
 
