@@ -15,6 +15,9 @@ The paper's pseudo-code, and how each line is implemented here (``N = pop_size``
   after generation ``g`` (``g >= stable_generations = S > 0``) the run is stable when the
   best fitness improved by at most ``stable_rtol * |best_{g-S}|`` over the last ``S``
   generations. ``stable_generations = 0`` switches the test off (run to ``max_generations``).
+  The runs can improve again after a plateau: on the paper's cylinder the default stop ends
+  them a median 5.4 % above the F they reach by generation 400 (`benchmarks/README.md`), so
+  a user after the best grasp rather than the paper's budget raises ``stable_generations``.
 * **007–009, evaluate, sort, select.** Every individual's fitness is known (children and
   mutants are evaluated when their feasibility is checked), so no extra call is made; the
   population is kept sorted (smaller is better, infeasible = ``+inf``) and its
