@@ -28,17 +28,16 @@ GRAD_RTOL = 1e-5  # directional derivatives against central differences (float64
 COUNT = 1200
 WELL_POSED_T1 = 1e4  # N^2; the loads here are below 2 N
 UNTESTED_STATUS_AGREEMENT = 0.998  # of 1,200 grasps (1 of them differed, exact cone, -O0)
-#: Every batch goes through one compiled `batch_solver` per cone, dtype and untested steps,
-#: padded to COUNT rows.
 
 
 @functools.cache
 def batch_solver(cone, untested_steps):
-    """``solver(p, n, mu, w_ext, c, config)``: `contact_forces` of a batch, ``config.f_min``
-    per row, jitted (one compile per dtype)."""
-    per_row = ForceConfig(cone=cone, untested_steps=untested_steps, f_min=0, tol=None)
-    return jax.jit(jax.vmap(lambda *a: contact_forces(*a[:-1], config=a[-1]),
-                            in_axes=(0, 0, 0, 0, 0, per_row)))
+    """``solver(p, n, mu, w_ext, c, f_min)``: `contact_forces` of a batch, ``f_min`` per row,
+    jitted (one compile per dtype; `solve` pads every batch to COUNT rows)."""
+    def one(p, n, mu, w_ext, c, f_min):
+        config = ForceConfig(cone=cone, untested_steps=untested_steps, f_min=f_min)
+        return contact_forces(p, n, mu, w_ext, c, config=config)
+    return jax.jit(jax.vmap(one))
 
 
 @functools.cache
@@ -75,8 +74,7 @@ def solve(cone, dtype, p, n, mu, w_ext, c, f_min=None, untested_steps=None):
     args = [np.asarray(a, dtype) for a in (p, n, mu, w_ext, c, f_min)]
     rows = len(args[0])
     args = [np.concatenate([a, np.repeat(a[:1], COUNT - rows, 0)]) for a in args]
-    config = ForceConfig(cone=cone, untested_steps=untested_steps, f_min=args[5], tol=None)
-    sol = batch_solver(cone, untested_steps)(*args[:5], config)
+    sol = batch_solver(cone, untested_steps)(*args)
     return jax.tree.map(lambda x: x[:rows], sol)
 
 
